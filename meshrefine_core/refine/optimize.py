@@ -26,7 +26,6 @@ from ..errors import InputError
 from ..progress import CancelToken, ProgressCallback, ProgressEvent
 from ..remesh import MeshOptimizer, MeshOptimizerParams
 from ..remesh.repair import make_manifold, untangle
-from ..remesh.topology import vertex_normals
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses, union_box
 from .params import RefineParams
@@ -64,10 +63,10 @@ def lr_scale_at(p: RefineParams, it: int) -> float:
     return p.lr_final + (1.0 - p.lr_final) * 0.5 * (1.0 + math.cos(math.pi * x))
 
 
-def visibility_scale(verts: torch.Tensor, faces: torch.Tensor, view_dirs: torch.Tensor, strength: float) -> torch.Tensor:
-    """(V,) Laplacian multiplier 1 + strength·(1 − s)², s = how squarely the best view sees the vertex."""
-    n = vertex_normals(verts.detach(), faces)
-    seen = (-(n @ view_dirs.T)).clamp_min(0.0).amax(1)
+def visibility_scale(normals: torch.Tensor, view_dirs: torch.Tensor, strength: float) -> torch.Tensor:
+    """(V,) Laplacian multiplier 1 + strength·(1 − s)², s = how squarely the best view sees the vertex
+    (its unit normal ``normals`` (V, 3) against the views' directions (6, 3))."""
+    seen = (-(view_dirs @ normals.t())).clamp_min(0.0).amax(0)
     return 1.0 + strength * (1.0 - seen) ** 2
 
 
@@ -160,7 +159,7 @@ def refine_mesh(
         (total * p.loss_scale).backward()
         if opt.vertices.grad is not None:  # one bad pixel must not poison the optimizer state
             torch.nan_to_num_(opt.vertices.grad, nan=0.0, posinf=0.0, neginf=0.0)
-        lap = (visibility_scale(opt.vertices, opt.faces, renderer.view_dirs, p.unseen_smoothing)
+        lap = (visibility_scale(renderer.last_vertex_normals, renderer.view_dirs, p.unseen_smoothing)
                if p.unseen_smoothing > 0 else None)
         opt.step(lap, lr_scale_at(p, it))
         terms = {"loss": total.detach(), **{k: x.detach() for k, x in parts.items()}}

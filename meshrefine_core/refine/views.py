@@ -14,22 +14,8 @@ import numpy as np
 import torch
 
 from ..cameras import CameraRig
-from ..render import (MeshTopology, antialias_compact, interpolate_compact, mesh_topology, rasterize_compact,
-                      render_views, to_image, transform_pos)
-
-
-def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(V, 3) unit area-weighted vertex normals with a bounded gradient everywhere.
-
-    Where a vertex's face normals cancel (a fold the remesher has not repaired yet) the
-    plain ``n / |n|`` has an unbounded (NaN in float32) gradient; ``n / sqrt(|n|² + ε²)``
-    keeps it finite. (The render package's ``vertex_normals`` clamps |n|² before ``rsqrt``,
-    whose backward overflows there.)
-    """
-    v0, v1, v2 = (verts.index_select(0, faces[:, k]) for k in range(3))
-    fn = torch.linalg.cross(v1 - v0, v2 - v0)
-    vn = torch.zeros_like(verts).index_add(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
-    return vn * torch.rsqrt((vn * vn).sum(-1, keepdim=True) + 1e-20)
+from ..render import (MeshTopology, antialias_compact, interpolate_compact, mesh_normals, mesh_topology,
+                      rasterize_compact, render_views, to_image, transform_pos)
 
 
 def _pixel_box(pos: torch.Tensor, resolution, margin: int = 3) -> tuple[int, int, int, int]:
@@ -42,13 +28,6 @@ def _pixel_box(pos: torch.Tensor, resolution, margin: int = 3) -> tuple[int, int
     r0, r1 = (1 - hi[1]) * 0.5 * h, (1 - lo[1]) * 0.5 * h
     clamp = lambda x, n: int(min(max(x, 0), n))  # noqa: E731
     return (clamp(r0 - margin, h), clamp(r1 + margin + 1, h), clamp(c0 - margin, w), clamp(c1 + margin + 1, w))
-
-
-def face_unit_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(F, 3) unit face normals, with the same bounded-gradient normalisation."""
-    v0, v1, v2 = (verts.index_select(0, faces[:, k]) for k in range(3))
-    fn = torch.linalg.cross(v1 - v0, v2 - v0)
-    return fn * torch.rsqrt((fn * fn).sum(-1, keepdim=True) + 1e-20)
 
 
 class ViewRenderer:
@@ -84,16 +63,17 @@ class ViewRenderer:
         pos = transform_pos(mvp, verts)
         self.last_box = _pixel_box(pos.detach(), resolution)
         cache = rasterize_compact(pos, faces, resolution, cull_backfaces)
-        n = vertex_normals(verts, faces) @ self.to_start.T
+        vn, fn = mesh_normals(verts, faces)  # world frame; rotated per pixel below (channel-first is fast)
+        self.last_vertex_normals = vn.detach()
         # Interpolated unit vertex normals are not renormalised per pixel: across a face of a
         # mesh fine enough to refine, their length differs from 1 by ~1e-3, and skipping the
         # per-pixel pass saves time.
-        nc = interpolate_compact(n, cache)  # (3, P)
+        nc = interpolate_compact(vn, cache)  # (3, P)
         if face_weight > 0:
             # A saw-tooth of vertices has smooth vertex normals but tilted faces: blending in the
             # flat face normal makes it visible to the loss (it never is to the targets).
-            fn = face_unit_normals(verts, faces) @ self.to_start.T
-            nc = torch.lerp(nc, fn.index_select(0, cache.face).t(), face_weight)
+            nc = torch.lerp(nc, fn.t().index_select(1, cache.face), face_weight)
+        nc = self.to_start @ nc  # world -> start-view camera frame
         normals = to_image(nc, cache)
         mask = (cache.ids > 0).to(normals.dtype).view(*cache.shape, 1)
         if topology is None:

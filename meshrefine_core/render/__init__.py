@@ -22,7 +22,8 @@ Primitives (compose them like nvdiffrast's; all batched over B views):
   (after each remesh) and pass it to antialias / render_*.
 
 Helpers: ``transform_pos(mvp (B,4,4)|(4,4), verts (V,3)) -> (B,V,4)``, ``face_normals``,
-``vertex_normals`` (area-weighted, bounded gradients at folds), ``view_depth(world_to_camera,
+``vertex_normals`` (area-weighted, bounded gradients at folds), ``mesh_normals`` (both unit normals in
+one pass), ``view_depth(world_to_camera,
 verts) -> (B,V)`` (distance along each view axis), ``screen_coords``, ``silhouette_edges``.
 
 Renders built on them (all differentiable in ``verts``):
@@ -51,7 +52,7 @@ Speed: ``bench/bench_render.py`` (``meshrefine_core.render.benchmark.bench_rende
 """
 
 from .aa import antialias, antialias_compact
-from .geometry import face_normals, transform_pos, vertex_normals, view_depth
+from .geometry import face_normals, mesh_normals, transform_pos, vertex_normals, view_depth
 from .interp import covered_pixels, interpolate, interpolate_compact, to_image
 from .raster import RastCache, get_cache, rasterize, rasterize_compact, screen_coords
 from .topology import MeshTopology, mesh_topology, silhouette_edges
@@ -59,7 +60,7 @@ from .views import perspective_camera, render_camera, render_preview, render_to_
 
 __all__ = [
     "rasterize", "interpolate", "antialias", "mesh_topology", "MeshTopology",
-    "transform_pos", "face_normals", "vertex_normals", "view_depth",
+    "transform_pos", "face_normals", "vertex_normals", "mesh_normals", "view_depth",
     "render_views", "render_camera", "render_preview", "perspective_camera", "shade", "render_to_dir",
     "rasterize_compact", "antialias_compact", "interpolate_compact", "to_image", "covered_pixels",
     "get_cache", "RastCache", "screen_coords", "silhouette_edges",

@@ -26,12 +26,16 @@ from typing import Optional
 import torch
 
 from ..errors import InputError
+from . import cpu_kernels
 from .interp import covered_pixels
 from .raster import _DEPTH_SCALE, check_faces, check_pos, screen_coords
 from .topology import MeshTopology, mesh_topology, silhouette_edges
 
 #: nvdiffrast's tolerance: an edge within 1/16 px of a pixel centre may leave that pixel uncovered.
 _CENTRE_EPS = 1.0 / 16.0
+#: z-buffer units (2**-28 of z_ndc): an outer surface this close to the edge's depth counts as behind
+#: it (a face adjacent to the edge; the comparison must not depend on the depth's rounding)
+_DEPTH_TOL = float(1 << 12)
 
 
 def antialias(
@@ -161,6 +165,11 @@ def _crossings(cache, pos: torch.Tensor, faces: torch.Tensor, topology: MeshTopo
     b = cache.shape[0]
     nv = pos.shape[1]
     dev = pos.device
+    if dev.type == "cpu" and cache.zbuf is not None and cpu_kernels.enabled():
+        x, y, z, _ = screen_coords(pos.detach(), h, w)
+        return cpu_kernels.crossings(x.reshape(-1), y.reshape(-1), z.reshape(-1), topology,
+                                     _backfacing(cache, pos, faces, h, w), cache.ids, cache.zbuf, b, nv, h, w, _CENTRE_EPS,
+                                     _DEPTH_TOL)
     with torch.no_grad():
         sil = silhouette_edges(topology, _backfacing(cache, pos, faces, h, w))  # (B, E)
         be = sil.nonzero()
@@ -226,7 +235,7 @@ def _crossings(cache, pos: torch.Tensor, faces: torch.Tensor, topology: MeshTopo
         za, zb = zf.index_select(0, ea).index_select(0, edge), zf.index_select(0, eb).index_select(0, edge)
         z_edge = ((za + s * (zb - za)) + 1.0) * _DEPTH_SCALE
         z_out = (cache.zbuf.index_select(0, outer) >> 32).to(z_edge.dtype)
-        keep = inside & (ids_in != ids_out) & (ids_in > 0) & ((ids_out == 0) | (z_out > z_edge))
+        keep = inside & (ids_in != ids_out) & (ids_in > 0) & ((ids_out == 0) | (z_out > z_edge - _DEPTH_TOL))
         if not bool(keep.any()):
             return None
         sel = keep.nonzero().squeeze(1)

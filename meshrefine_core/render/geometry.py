@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from . import cpu_kernels
 
 
 def as_matrices(m, like: torch.Tensor) -> torch.Tensor:
@@ -65,6 +66,40 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     acc = torch.zeros(3, verts.shape[0], dtype=verts.dtype, device=verts.device)
     acc = acc.index_add(1, faces.t().reshape(-1), fn.repeat(1, 3))  # corner-major
     return (acc * ((acc * acc).sum(0) + 1e-20).rsqrt()).t()
+
+
+def mesh_normals(verts: torch.Tensor, faces: torch.Tensor, eps: float = 1e-20) -> tuple[torch.Tensor, torch.Tensor]:
+    """(unit vertex normals (V, 3), unit face normals (F, 3)) in one pass, differentiable in ``verts``.
+
+    The same quantities as :func:`vertex_normals` and ``face_normals`` (both normalised as
+    ``n / sqrt(|n|² + eps)``, bounded gradients at folds and degenerate faces); on CPU a compiled
+    kernel computes both and their backward, elsewhere the torch formulas.
+    """
+    verts = check_verts(verts)
+    if verts.device.type == "cpu" and cpu_kernels.enabled():
+        return _MeshNormals.apply(verts, faces, float(eps))
+    fn = _face_normals_t(verts, faces)
+    acc = torch.zeros(3, verts.shape[0], dtype=verts.dtype, device=verts.device)
+    acc = acc.index_add(1, faces.t().reshape(-1), fn.repeat(1, 3))
+    vn = acc * ((acc * acc).sum(0) + eps).rsqrt()
+    return vn.t(), (fn * ((fn * fn).sum(0) + eps).rsqrt()).t()
+
+
+class _MeshNormals(torch.autograd.Function):
+    """Compiled forward/backward of :func:`mesh_normals` (CPU)."""
+
+    @staticmethod
+    def forward(ctx, verts, faces, eps):
+        vn, fn, cross, acc = cpu_kernels.normals_forward(verts.detach(), faces, eps)
+        ctx.save_for_backward(verts, faces, cross, acc)
+        ctx.eps = eps
+        return vn, fn
+
+    @staticmethod
+    def backward(ctx, g_vn, g_fn):
+        verts, faces, cross, acc = ctx.saved_tensors
+        g = cpu_kernels.normals_backward(verts.detach(), faces, ctx.eps, cross, acc, g_vn, g_fn)
+        return g, None, None
 
 
 def view_depth(world_to_camera, verts: torch.Tensor) -> torch.Tensor:

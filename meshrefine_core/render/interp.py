@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import InputError
+from . import cpu_kernels
 from .raster import _DEPTH_SCALE, _KEY_BG, RastCache, check_faces, get_cache
 
 
@@ -60,6 +61,10 @@ class BarycentricInterp(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, table, idx, bary):
+        ctx.fast = table.device.type == "cpu" and cpu_kernels.enabled()
+        if ctx.fast:
+            ctx.save_for_backward(table, idx, bary)
+            return cpu_kernels.interp_forward(table, idx, bary)
         c = table.shape[0]
         g = table.index_select(1, idx.reshape(-1)).view(c, 3, -1)  # (C, corner, P)
         out = torch.addcmul(torch.addcmul(g[:, 0] * bary[0], g[:, 1], bary[1]), g[:, 2], bary[2])
@@ -69,6 +74,11 @@ class BarycentricInterp(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        if ctx.fast:
+            table, idx, bary = ctx.saved_tensors
+            d_table, d_bary = cpu_kernels.interp_backward(table, idx, bary, grad, ctx.needs_input_grad[0],
+                                                          ctx.needs_input_grad[2])
+            return d_table, None, d_bary
         g, idx, bary = ctx.saved_tensors
         d_table = d_bary = None
         if ctx.needs_input_grad[0]:

@@ -35,6 +35,7 @@ from typing import Optional, Sequence
 import torch
 
 from ..errors import InputError
+from . import cpu_kernels
 
 #: Face ids are stored in float32 in ``rast``; they are exact up to 2**24.
 MAX_FACES = 1 << 24
@@ -177,21 +178,26 @@ def rasterize_compact(pos_clip: torch.Tensor, faces: torch.Tensor, resolution: i
         x, y, z, _ = screen_coords(p, h, w)
         ok_v = (p[..., 3] > 1e-8) & (p[..., 2] >= -p[..., 3]) & (p[..., 2] <= p[..., 3])
         x = torch.where(ok_v & torch.isfinite(x) & torch.isfinite(y), x, torch.nan)  # a NaN corner makes its faces' boxes empty
-        zbuf, backfacing = _zbuffer(x, y, z, faces, h, w, cull_backfaces)
-        covered = zbuf < _KEY_OUT
-        bij = covered.view(b, h, w).nonzero()  # (P, 3): view, row, column (no integer division)
-        view, prow, pcol = bij.unbind(1)
-        pix = (view * h + prow) * w + pcol
-        key = zbuf.index_select(0, pix)
-        face = key & _LOW_MASK
+        if dev.type == "cpu" and cpu_kernels.enabled():
+            zbuf, backfacing = cpu_kernels.zbuffer(x, y, z, faces, h, w, cull_backfaces)
+            pix, face, view, prow, pcol, ids = cpu_kernels.covered(zbuf, h, w)
+            key = zbuf.index_select(0, pix)
+        else:
+            zbuf, backfacing = _zbuffer(x, y, z, faces, h, w, cull_backfaces)
+            covered = zbuf < _KEY_OUT
+            bij = covered.view(b, h, w).nonzero()  # (P, 3): view, row, column (no integer division)
+            view, prow, pcol = bij.unbind(1)
+            pix = (view * h + prow) * w + pcol
+            key = zbuf.index_select(0, pix)
+            face = key & _LOW_MASK
+            ids = torch.zeros(b * h * w, dtype=torch.int32, device=dev)
+            ids.index_copy_(0, pix, (face + 1).to(torch.int32))
         zndc = (key >> 32).to(pos.dtype) * (1.0 / _DEPTH_SCALE) - 1.0
-        ids = torch.zeros(b * h * w, dtype=torch.int32, device=dev)
-        ids.index_copy_(0, pix, (face + 1).to(torch.int32))
         vid = faces.index_select(0, face).t().contiguous()  # (3, P) corners of each pixel's face (row gather: fast)
         gvid = vid + view * nv
 
     xd, yd, _, inv_w = screen_coords(pos, h, w)
-    lam = ScreenBarycentrics.apply(xd.reshape(-1), yd.reshape(-1), gvid, pcol.to(pos.dtype), prow.to(pos.dtype))
+    lam = ScreenBarycentrics.apply(xd.reshape(-1), yd.reshape(-1), gvid, pcol.to(pos.dtype), prow.to(pos.dtype), view, b)
     bary = lam
     if not bool(torch.all(pos.detach()[..., 3] == 1.0)):  # perspective-correct: lambda_k / w_k, renormalised
         q = inv_w.reshape(-1).index_select(0, gvid.reshape(-1)).view(3, -1)
@@ -211,7 +217,14 @@ class ScreenBarycentrics(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, y, vid, px, py):
+    def forward(ctx, x, y, vid, px, py, view=None, num_views=1):
+        ctx.n = x.shape[0]
+        ctx.fast = x.device.type == "cpu" and view is not None and cpu_kernels.enabled()
+        if ctx.fast:  # compiled kernels: recompute the corners in backward instead of saving them
+            lam = cpu_kernels.screen_bary_forward(x, y, vid, px, py)
+            ctx.save_for_backward(x, y, vid, px, py, lam, view)
+            ctx.num_views = num_views
+            return lam
         idx = vid.reshape(-1)
         cx = x.index_select(0, idx).view(3, -1) - px  # corners relative to the pixel centre
         cy = y.index_select(0, idx).view(3, -1) - py
@@ -223,11 +236,14 @@ class ScreenBarycentrics(torch.autograd.Function):
         inv = 1.0 / area
         lam = a * inv
         ctx.save_for_backward(cx, cy, inv, lam, vid)
-        ctx.n = x.shape[0]
         return lam
 
     @staticmethod
     def backward(ctx, g):
+        if ctx.fast:
+            x, y, vid, px, py, lam, view = ctx.saved_tensors
+            dx, dy = cpu_kernels.screen_bary_backward(x, y, vid, px, py, lam, g, view, ctx.num_views)
+            return dx, dy, None, None, None, None, None
         cx, cy, inv, lam, vid = ctx.saved_tensors
         x0, x1, x2 = cx.unbind(0)
         y0, y1, y2 = cy.unbind(0)
@@ -239,7 +255,7 @@ class ScreenBarycentrics(torch.autograd.Function):
         out = torch.zeros(2, ctx.n, dtype=src.dtype, device=src.device)
         out.scatter_add_(1, vid.reshape(1, -1).expand(2, -1), src)
         dx, dy = out.unbind(0)
-        return dx, dy, None, None, None
+        return dx, dy, None, None, None, None, None
 
 
 def _zbuffer(x, y, z, faces, h: int, w: int, cull: bool = False) -> tuple[torch.Tensor, torch.Tensor]:

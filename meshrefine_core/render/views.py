@@ -12,7 +12,7 @@ import torch
 from ..cameras import CameraRig, look_at_origin, perspective_projection
 from ..errors import InputError
 from .aa import antialias_compact
-from .geometry import as_matrices, check_verts, transform_pos, vertex_normals, view_depth
+from .geometry import as_matrices, check_verts, mesh_normals, transform_pos, view_depth
 from .interp import interpolate_compact, to_image
 from .raster import as_resolution, check_faces, rasterize_compact
 from .topology import MeshTopology
@@ -49,13 +49,13 @@ def render_camera(
         raise InputError(f"{proj.shape[0]} projections for {w2c.shape[0]} cameras", "give one projection or one per camera")
     pos = transform_pos(torch.matmul(proj, w2c), verts)
     cache = rasterize_compact(pos, faces, resolution, cull_backfaces)
-    vn = vertex_normals(verts, faces)
+    vn, _ = mesh_normals(verts, faces)
     if normal_rotation is None:
         attr = torch.matmul(vn, w2c[:, :3, :3].transpose(1, 2))  # (B, V, 3) each camera's frame
+        n = interpolate_compact(attr, cache)  # (3, P)
     else:
         rot = torch.as_tensor(np.asarray(normal_rotation) if not isinstance(normal_rotation, torch.Tensor) else normal_rotation)
-        attr = vn @ rot.to(verts).t()
-    n = interpolate_compact(attr, cache)  # (3, P)
+        n = rot.to(verts) @ interpolate_compact(vn, cache)  # (3, P): rotating channel-first is cheap
     n = n * ((n * n).sum(0) + 1e-20).rsqrt()  # unit length; bounded gradient where n -> 0
     normals = to_image(n, cache)  # (B, H, W, 3)
     mask = (cache.ids > 0).to(normals.dtype).view(*cache.shape, 1)

@@ -1,0 +1,469 @@
+"""Compiled CPU kernels (numba) for the rasteriser's gradient-free passes.
+
+The differentiable parts of the render package stay plain torch (autograd, and the same code on
+CUDA/MPS). What needs no gradient and is a per-pixel loop — the z-buffer and the list of covered
+pixels — is a few lines of scalar code that eager torch can only express as many full-size
+gathers and scatters; on CPU these kernels do it in one pass each, parallel over views.
+They compute what the torch path computes (same key layout, same tie rule, same inside test),
+so either path can serve the other's tests; ``MESHREFINE_KERNELS=torch`` turns them off.
+
+numba compiles each kernel once per machine (cached on disk); where numba is missing or fails
+to compile, :func:`enabled` is False and the torch path is used.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+
+import numpy as np
+import torch
+
+try:  # numba is a dependency, but a broken install must only cost speed
+    import numba
+    from numba import njit, prange
+except Exception:  # pragma: no cover - exercised only without numba
+    numba = None
+
+_STATE = {"ok": None}
+
+# The key layout of raster.py (kept literal here so the kernels compile without globals lookups).
+_DEPTH_SCALE = float(1 << 28)
+_DEPTH_MAX = 2.0 * _DEPTH_SCALE
+_KEY_OUT = 1 << 62
+_KEY_BG = np.iinfo(np.int64).max
+_INSIDE_EPS = 1e-6
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels are used (numba importable, compiles, not turned off)."""
+    if os.environ.get("MESHREFINE_KERNELS", "").strip().lower() == "torch" or numba is None:
+        return False
+    if _STATE["ok"] is None:
+        try:  # compile (or load from the cache) once, on a tiny input
+            x = torch.tensor([[0.0, 2.0, 0.0]])
+            zbuffer(x, torch.tensor([[0.0, 0.0, 2.0]]), torch.zeros(1, 3), torch.tensor([[0, 1, 2]]), 3, 3, False)
+            _STATE["ok"] = True
+        except Exception as e:  # pragma: no cover - a numba/llvmlite that cannot compile here
+            warnings.warn(f"meshrefine: compiled CPU kernels unavailable ({e}); using the torch rasteriser")
+            _STATE["ok"] = False
+    return bool(_STATE["ok"])
+
+
+if numba is not None:
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _zbuffer_kernel(x, y, z, faces, h, w, cull, zbuf, backfacing):  # pragma: no cover - compiled
+        nb, nf = x.shape[0], faces.shape[0]
+        for b in prange(nb):
+            base = b * h * w
+            for f in range(nf):
+                i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+                # the face's side and validity in the input precision, exactly as the torch path
+                # and antialias's fallback compute them (edge-on faces must agree)
+                fx0, fx1, fx2, fy0, fy1, fy2 = x[b, i0], x[b, i1], x[b, i2], y[b, i0], y[b, i1], y[b, i2]
+                area_in = (fx1 - fx0) * (fy2 - fy0) - (fx2 - fx0) * (fy1 - fy0)
+                backfacing[b, f] = area_in > 0
+                x0, x1, x2 = np.float64(fx0), np.float64(fx1), np.float64(fx2)
+                y0, y1, y2 = np.float64(fy0), np.float64(fy1), np.float64(fy2)
+                area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+                if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
+                        and math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
+                    continue
+                if cull:
+                    if not area_in < -1e-12:
+                        continue
+                elif not abs(area_in) > 1e-12:
+                    continue
+                c0 = max(math.ceil(min(x0, x1, x2)), 0.0)
+                c1 = min(math.floor(max(x0, x1, x2)), w - 1.0)
+                r0 = max(math.ceil(min(y0, y1, y2)), 0.0)
+                r1 = min(math.floor(max(y0, y1, y2)), h - 1.0)
+                if c1 < c0 or r1 < r0:
+                    continue
+                inv = 1.0 / area
+                # lambda_k(px, py) = (e_k + ex_k * px + ey_k * py) * inv, the edge function of the
+                # edge opposite corner k; stepped along the row, tested without branches
+                ex0, ey0 = (y1 - y2) * inv, (x2 - x1) * inv
+                ex1, ey1 = (y2 - y0) * inv, (x0 - x2) * inv
+                ex2, ey2 = (y0 - y1) * inv, (x1 - x0) * inv
+                e0 = (x1 * y2 - x2 * y1) * inv
+                e1 = (x2 * y0 - x0 * y2) * inv
+                e2 = (x0 * y1 - x1 * y0) * inv
+                z0 = (np.float64(z[b, i0]) + 1.0) * _DEPTH_SCALE
+                z1 = (np.float64(z[b, i1]) + 1.0) * _DEPTH_SCALE
+                z2 = (np.float64(z[b, i2]) + 1.0) * _DEPTH_SCALE
+                ic0, ic1 = int(c0), int(c1)
+                for r in range(int(r0), int(r1) + 1):
+                    py = float(r)
+                    row = base + r * w
+                    l0 = e0 + ey0 * py + ex0 * c0
+                    l1 = e1 + ey1 * py + ex1 * c0
+                    l2 = e2 + ey2 * py + ex2 * c0
+                    for c in range(ic0, ic1 + 1):
+                        d = min(max(l0 * z0 + l1 * z1 + l2 * z2, 0.0), _DEPTH_MAX)
+                        key = (np.int64(d) << 32) | f
+                        if min(l0, l1, l2) < -_INSIDE_EPS:
+                            key = _KEY_BG
+                        zbuf[row + c] = min(zbuf[row + c], key)
+                        l0 += ex0
+                        l1 += ex1
+                        l2 += ex2
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _covered_kernel(zbuf, nb, h, w):  # pragma: no cover - compiled
+        counts = np.zeros(nb * h + 1, np.int64)  # covered pixels per image row, then their offsets
+        for br in prange(nb * h):
+            n = 0
+            for i in range(br * w, br * w + w):
+                if zbuf[i] < _KEY_OUT:
+                    n += 1
+            counts[br + 1] = n
+        for k in range(nb * h):
+            counts[k + 1] += counts[k]
+        n = counts[nb * h]
+        pix = np.empty(n, np.int64)
+        face = np.empty(n, np.int64)
+        view = np.empty(n, np.int64)
+        prow = np.empty(n, np.int64)
+        pcol = np.empty(n, np.int64)
+        ids = np.empty(zbuf.shape[0], np.int32)
+        for br in prange(nb * h):
+            k = counts[br]
+            b, r = br // h, br % h
+            for c in range(w):
+                i = br * w + c
+                key = zbuf[i]
+                if key < _KEY_OUT:
+                    f = key & 0xFFFFFFFF
+                    pix[k], face[k], view[k], prow[k], pcol[k] = i, f, b, r, c
+                    ids[i] = f + 1
+                    k += 1
+                else:
+                    ids[i] = 0
+        return pix, face, view, prow, pcol, ids
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _bary_fwd_kernel(x, y, vid, px, py, lam):  # pragma: no cover - compiled
+        for p in prange(vid.shape[1]):
+            i0, i1, i2 = vid[0, p], vid[1, p], vid[2, p]
+            x0, x1, x2 = x[i0] - px[p], x[i1] - px[p], x[i2] - px[p]
+            y0, y1, y2 = y[i0] - py[p], y[i1] - py[p], y[i2] - py[p]
+            a0, a1, a2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+            area = a0 + a1 + a2
+            if not abs(area) > 1e-30:
+                area = 1e-30
+            inv = 1.0 / area
+            lam[0, p], lam[1, p], lam[2, p] = a0 * inv, a1 * inv, a2 * inv
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _bary_bwd_kernel(x, y, vid, px, py, lam, g, starts, dx, dy):  # pragma: no cover - compiled
+        # pixels are sorted by view and each view's corners are its own rows of x, y: views never
+        # write the same row, so the scatter runs in parallel over views without races
+        for b in prange(starts.shape[0] - 1):
+            for p in range(starts[b], starts[b + 1]):
+                i0, i1, i2 = vid[0, p], vid[1, p], vid[2, p]
+                x0, x1, x2 = x[i0] - px[p], x[i1] - px[p], x[i2] - px[p]
+                y0, y1, y2 = y[i0] - py[p], y[i1] - py[p], y[i2] - py[p]
+                area = (x1 * y2 - x2 * y1) + (x2 * y0 - x0 * y2) + (x0 * y1 - x1 * y0)
+                if not abs(area) > 1e-30:
+                    area = 1e-30
+                inv = 1.0 / area
+                g0, g1, g2 = g[0, p], g[1, p], g[2, p]
+                gx = (g0 * (y1 - y2) + g1 * (y2 - y0) + g2 * (y0 - y1)) * inv
+                gy = (g0 * (x2 - x1) + g1 * (x0 - x2) + g2 * (x1 - x0)) * inv
+                dx[i0] -= lam[0, p] * gx
+                dy[i0] -= lam[0, p] * gy
+                dx[i1] -= lam[1, p] * gx
+                dy[i1] -= lam[1, p] * gy
+                dx[i2] -= lam[2, p] * gx
+                dy[i2] -= lam[2, p] * gy
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _interp_fwd_kernel(table, idx, bary, out):  # pragma: no cover - compiled
+        nc = table.shape[0]
+        for p in prange(idx.shape[1]):
+            i0, i1, i2 = idx[0, p], idx[1, p], idx[2, p]
+            b0, b1, b2 = bary[0, p], bary[1, p], bary[2, p]
+            for c in range(nc):
+                out[c, p] = b0 * table[c, i0] + b1 * table[c, i1] + b2 * table[c, i2]
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _interp_bwd_table_kernel(grad, idx, bary, d_table):  # pragma: no cover - compiled
+        # parallel over channels: each writes its own row of d_table
+        for c in prange(grad.shape[0]):
+            for p in range(idx.shape[1]):
+                gp = grad[c, p]
+                d_table[c, idx[0, p]] += bary[0, p] * gp
+                d_table[c, idx[1, p]] += bary[1, p] * gp
+                d_table[c, idx[2, p]] += bary[2, p] * gp
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _interp_bwd_bary_kernel(table, idx, grad, d_bary):  # pragma: no cover - compiled
+        nc = table.shape[0]
+        for p in prange(idx.shape[1]):
+            s0 = s1 = s2 = 0.0
+            for c in range(nc):
+                gp = grad[c, p]
+                s0 += table[c, idx[0, p]] * gp
+                s1 += table[c, idx[1, p]] * gp
+                s2 += table[c, idx[2, p]] * gp
+            d_bary[0, p], d_bary[1, p], d_bary[2, p] = s0, s1, s2
+
+
+    @njit(cache=True, nogil=True)
+    def _crossings_kernel(x, y, z, edges, edge_faces, edge_opposite, flip, always, back, ids, zbuf,
+                          nb, nv, h, w, centre_eps, depth_tol):  # pragma: no cover - compiled
+        ne = edges.shape[0]
+        cap = 1024
+        inner_o = np.empty(cap, np.int64)
+        outer_o = np.empty(cap, np.int64)
+        ea_o = np.empty(cap, np.int64)
+        eb_o = np.empty(cap, np.int64)
+        steep_o = np.empty(cap, np.bool_)
+        v_o = np.empty(cap, np.float64)
+        flip_o = np.empty(cap, np.float64)
+        t_o = np.empty(cap, np.float64)
+        n = 0
+        for b in range(nb):
+            for e in range(ne):
+                f0, f1 = edge_faces[0, e], edge_faces[1, e]
+                if not (always[e] or ((back[b, f0] != back[b, max(f1, 0)]) != flip[e])):
+                    continue
+                ia, ib, ic = edges[e, 0] + b * nv, edges[e, 1] + b * nv, edge_opposite[e] + b * nv
+                xa, ya, xb, yb, xc, yc = x[ia], y[ia], x[ib], y[ib], x[ic], y[ic]
+                if not (math.isfinite(xa) and math.isfinite(ya) and math.isfinite(xb) and math.isfinite(yb)
+                        and math.isfinite(xc) and math.isfinite(yc)):
+                    continue
+                steep = abs(yb - ya) >= abs(xb - xa)
+                if steep:  # u: across the pixel pair, v: the scan line
+                    ua, va, ub, vb, uc_, vc_, span_u, span_v = xa, ya, xb, yb, xc, yc, w, h
+                else:
+                    ua, va, ub, vb, uc_, vc_, span_u, span_v = ya, xa, yb, xb, yc, xc, h, w
+                lo = max(math.ceil(min(va, vb)), 0.0)
+                hi = min(math.ceil(max(va, vb)) - 1.0, span_v - 1.0)
+                if hi < lo:
+                    continue
+                slope = (ub - ua) / (vb - va)
+                c_left = uc_ < ua + (vc_ - va) * slope  # the face lies toward smaller u
+                za, zb = z[ia], z[ib]
+                step = 1 if steep else w
+                for vi in range(int(lo), int(hi) + 1):
+                    s = (vi - va) / (vb - va)
+                    uc = ua + s * (ub - ua)
+                    u0 = math.floor(uc)
+                    if u0 < 0 or u0 > span_u - 2:
+                        continue
+                    u0i = int(u0)
+                    p_left = (b * h + vi) * w + u0i if steep else (b * h + u0i) * w + vi
+                    if c_left:
+                        inner, outer, u_in = p_left, p_left + step, u0
+                    else:
+                        inner, outer, u_in = p_left + step, p_left, u0 + 1.0
+                    # an edge within 1/16 px of the inner centre may have left that pixel uncovered
+                    if ids[inner] == 0 and abs(uc - u_in) < centre_eps and (u0 >= 1 if c_left else u0 + 1 <= span_u - 2):
+                        d = -step if c_left else step
+                        inner, outer = inner + d, outer + d
+                    id_in, id_out = ids[inner], ids[outer]
+                    if id_in == id_out or id_in <= 0:
+                        continue
+                    if id_out != 0:  # the outer pixel must show a surface behind the edge
+                        z_edge = ((za + s * (zb - za)) + 1.0) * _DEPTH_SCALE
+                        if not float(zbuf[outer] >> 32) > z_edge - depth_tol:
+                            continue
+                    if n == cap:
+                        cap *= 2
+                        inner_o, outer_o, ea_o, eb_o = _grow(inner_o, cap), _grow(outer_o, cap), _grow(ea_o, cap), _grow(eb_o, cap)
+                        steep_o, v_o, flip_o, t_o = _grow(steep_o, cap), _grow(v_o, cap), _grow(flip_o, cap), _grow(t_o, cap)
+                    sign = 1.0 if c_left else -1.0
+                    pu = float(inner % w) if steep else float((inner // w) % h)
+                    inner_o[n], outer_o[n], ea_o[n], eb_o[n] = inner, outer, ia, ib
+                    steep_o[n], v_o[n], flip_o[n] = steep, float(vi), sign
+                    t_o[n] = min(max((uc - pu) * sign, 0.0), 1.0)
+                    n += 1
+        # one crossing per pixel pair (coincident edges would blend it twice): the nearest the inner pixel
+        pair = np.empty(n, np.int64)
+        for i in range(n):
+            pair[i] = inner_o[i] * 4 + (2 if outer_o[i] > inner_o[i] else 0) + (1 if steep_o[i] else 0)
+        order = np.argsort(pair, kind="mergesort")
+        keep = np.empty(n, np.int64)
+        m = 0
+        i = 0
+        while i < n:
+            best = order[i]
+            tb = np.int64(t_o[best] * (1 << 20))
+            j = i + 1
+            while j < n and pair[order[j]] == pair[order[i]]:
+                tj = np.int64(t_o[order[j]] * (1 << 20))
+                if tj < tb:
+                    best, tb = order[j], tj
+                j += 1
+            keep[m] = best
+            m += 1
+            i = j
+        keep = np.sort(keep[:m])
+        return inner_o[keep], outer_o[keep], ea_o[keep], eb_o[keep], steep_o[keep], v_o[keep], flip_o[keep]
+
+    @njit(cache=True, nogil=True)
+    def _grow(a, cap):  # pragma: no cover - compiled
+        out = np.empty(cap, a.dtype)
+        out[: a.shape[0]] = a
+        return out
+
+
+    @njit(cache=True, nogil=True)
+    def _normals_fwd_kernel(v, faces, eps, cross, acc, vn, fn):  # pragma: no cover - compiled
+        for f in range(faces.shape[0]):
+            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+            ex, ey, ez = v[i1, 0] - v[i0, 0], v[i1, 1] - v[i0, 1], v[i1, 2] - v[i0, 2]
+            gx, gy, gz = v[i2, 0] - v[i0, 0], v[i2, 1] - v[i0, 1], v[i2, 2] - v[i0, 2]
+            cx, cy, cz = ey * gz - ez * gy, ez * gx - ex * gz, ex * gy - ey * gx
+            cross[f, 0], cross[f, 1], cross[f, 2] = cx, cy, cz
+            s = 1.0 / math.sqrt(cx * cx + cy * cy + cz * cz + eps)
+            fn[f, 0], fn[f, 1], fn[f, 2] = cx * s, cy * s, cz * s
+            for i in (i0, i1, i2):
+                acc[i, 0] += cx
+                acc[i, 1] += cy
+                acc[i, 2] += cz
+        for i in range(acc.shape[0]):
+            s = 1.0 / math.sqrt(acc[i, 0] ** 2 + acc[i, 1] ** 2 + acc[i, 2] ** 2 + eps)
+            vn[i, 0], vn[i, 1], vn[i, 2] = acc[i, 0] * s, acc[i, 1] * s, acc[i, 2] * s
+
+    @njit(cache=True, nogil=True)
+    def _normals_bwd_kernel(v, faces, eps, cross, acc, g_vn, g_fn, use_vn, use_fn, g_v):  # pragma: no cover - compiled
+        nv = acc.shape[0]
+        g_acc = np.zeros((nv, 3), acc.dtype)
+        if use_vn:  # y = n / sqrt(|n|² + eps): dL/dn = g / s - n (n·g) / s³
+            for i in range(nv):
+                n0, n1, n2 = acc[i, 0], acc[i, 1], acc[i, 2]
+                q = 1.0 / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + eps)
+                d = (n0 * g_vn[i, 0] + n1 * g_vn[i, 1] + n2 * g_vn[i, 2]) * q * q * q
+                g_acc[i, 0], g_acc[i, 1], g_acc[i, 2] = g_vn[i, 0] * q - n0 * d, g_vn[i, 1] * q - n1 * d, g_vn[i, 2] * q - n2 * d
+        for f in range(faces.shape[0]):
+            i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+            hx = g_acc[i0, 0] + g_acc[i1, 0] + g_acc[i2, 0]
+            hy = g_acc[i0, 1] + g_acc[i1, 1] + g_acc[i2, 1]
+            hz = g_acc[i0, 2] + g_acc[i1, 2] + g_acc[i2, 2]
+            if use_fn:
+                cx, cy, cz = cross[f, 0], cross[f, 1], cross[f, 2]
+                q = 1.0 / math.sqrt(cx * cx + cy * cy + cz * cz + eps)
+                d = (cx * g_fn[f, 0] + cy * g_fn[f, 1] + cz * g_fn[f, 2]) * q * q * q
+                hx += g_fn[f, 0] * q - cx * d
+                hy += g_fn[f, 1] * q - cy * d
+                hz += g_fn[f, 2] * q - cz * d
+            # c = e × g with e = v1 - v0, g = v2 - v0: dL/de = g × h, dL/dg = h × e
+            ex, ey, ez = v[i1, 0] - v[i0, 0], v[i1, 1] - v[i0, 1], v[i1, 2] - v[i0, 2]
+            gx, gy, gz = v[i2, 0] - v[i0, 0], v[i2, 1] - v[i0, 1], v[i2, 2] - v[i0, 2]
+            dex, dey, dez = gy * hz - gz * hy, gz * hx - gx * hz, gx * hy - gy * hx
+            dgx, dgy, dgz = hy * ez - hz * ey, hz * ex - hx * ez, hx * ey - hy * ex
+            g_v[i1, 0] += dex
+            g_v[i1, 1] += dey
+            g_v[i1, 2] += dez
+            g_v[i2, 0] += dgx
+            g_v[i2, 1] += dgy
+            g_v[i2, 2] += dgz
+            g_v[i0, 0] -= dex + dgx
+            g_v[i0, 1] -= dey + dgy
+            g_v[i0, 2] -= dez + dgz
+
+
+def crossings(x, y, z, topology, backfacing, ids, zbuf, nb: int, nv: int, h: int, w: int, centre_eps: float,
+              depth_tol: float):
+    """The antialiasing pass's (pixel pair, silhouette edge) crossings, as ``aa._crossings`` returns them.
+
+    ``x``, ``y``, ``z`` (B*V,) detached screen coordinates; ``backfacing`` (B, F) bool; ``ids`` and
+    ``zbuf`` the rasteriser's. Returns (inner, outer, ea, eb, steep, v, flip) or None.
+    """
+    out = _crossings_kernel(_np(x), _np(y), _np(z), _np(topology.edges), _np(topology.edge_faces),
+                            _np(topology.edge_opposite), _np(topology.flip), _np(topology.always), _np(backfacing),
+                            _np(ids), _np(zbuf), int(nb), int(nv), int(h), int(w), float(centre_eps),
+                            float(depth_tol))
+    if len(out[0]) == 0:
+        return None
+    inner, outer, ea, eb, steep, v, flip = (torch.from_numpy(a) for a in out)
+    return inner, outer, ea, eb, steep, v.to(x.dtype), flip.to(x.dtype)
+
+
+def normals_forward(verts: torch.Tensor, faces: torch.Tensor, eps: float):
+    """Unit vertex normals (V, 3), unit face normals (F, 3), and the face cross products and
+    per-vertex sums that :func:`normals_backward` needs."""
+    v, f = _np(verts), _np(faces)
+    cross = np.empty((f.shape[0], 3), v.dtype)
+    acc = np.zeros((v.shape[0], 3), v.dtype)
+    vn = np.empty_like(acc)
+    fn = np.empty_like(cross)
+    _normals_fwd_kernel(v, f, float(eps), cross, acc, vn, fn)
+    return tuple(torch.from_numpy(a) for a in (vn, fn, cross, acc))
+
+
+def normals_backward(verts, faces, eps: float, cross, acc, g_vn, g_fn) -> torch.Tensor:
+    """Gradient (V, 3) of the vertex positions from those of the unit vertex and face normals (either may be None)."""
+    v = _np(verts)
+    g_v = np.zeros_like(v)
+    dummy_v = np.zeros((1, 3), v.dtype)
+    _normals_bwd_kernel(v, _np(faces), float(eps), _np(cross), _np(acc),
+                        dummy_v if g_vn is None else _np(g_vn.to(verts.dtype)),
+                        dummy_v if g_fn is None else _np(g_fn.to(verts.dtype)), g_vn is not None, g_fn is not None, g_v)
+    return torch.from_numpy(g_v)
+
+
+def screen_bary_forward(x, y, vid, px, py) -> torch.Tensor:
+    """(3, P) screen-space barycentrics of pixel centres (px, py) in the faces with corner rows ``vid`` (3, P)."""
+    lam = torch.empty(3, vid.shape[1], dtype=x.dtype)
+    _bary_fwd_kernel(_np(x), _np(y), _np(vid), _np(px.to(x.dtype)), _np(py.to(x.dtype)), lam.numpy())
+    return lam
+
+
+def screen_bary_backward(x, y, vid, px, py, lam, g, view, num_views: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients (N,), (N,) of x, y from the barycentrics' gradient ``g`` (3, P); pixels sorted by ``view``."""
+    starts = torch.searchsorted(view.contiguous(), torch.arange(num_views + 1, dtype=view.dtype))
+    dx = torch.zeros(x.shape[0], dtype=g.dtype)
+    dy = torch.zeros(x.shape[0], dtype=g.dtype)
+    _bary_bwd_kernel(_np(x), _np(y), _np(vid), _np(px.to(x.dtype)), _np(py.to(x.dtype)), _np(lam), _np(g.to(x.dtype)),
+                     _np(starts), dx.numpy(), dy.numpy())
+    return dx, dy
+
+
+def interp_forward(table: torch.Tensor, idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
+    """(C, P) = sum_k bary[k] * table[:, idx[k]] for ``table`` (C, N), ``idx`` (3, P), ``bary`` (3, P)."""
+    out = torch.empty(table.shape[0], idx.shape[1], dtype=table.dtype)
+    _interp_fwd_kernel(_np(table), _np(idx), _np(bary.to(table.dtype)), out.numpy())
+    return out
+
+
+def interp_backward(table, idx, bary, grad, need_table: bool, need_bary: bool):
+    """Gradients of :func:`interp_forward` with respect to ``table`` (C, N) and ``bary`` (3, P)."""
+    grad = _np(grad.to(table.dtype))
+    d_table = d_bary = None
+    if need_table:
+        d_table = torch.zeros(table.shape, dtype=table.dtype)
+        _interp_bwd_table_kernel(grad, _np(idx), _np(bary.to(table.dtype)), d_table.numpy())
+    if need_bary:
+        d_bary = torch.empty(3, idx.shape[1], dtype=table.dtype)
+        _interp_bwd_bary_kernel(_np(table), _np(idx), grad, d_bary.numpy())
+    return d_table, d_bary
+
+
+def zbuffer(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, faces: torch.Tensor, h: int, w: int,
+            cull: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B*H*W,) int64 z-buffer keys (depth << 32 | face; background = int64 max) and backfacing (B, F).
+
+    ``x``, ``y`` (B, V) pixel coordinates (NaN: the vertex is clipped, its faces are skipped),
+    ``z`` (B, V) z_ndc; ``faces`` (F, 3) int64. CPU tensors; nothing here has gradients.
+    """
+    b = x.shape[0]
+    zbuf = np.full(b * h * w, np.iinfo(np.int64).max, dtype=np.int64)
+    back = np.zeros((b, faces.shape[0]), dtype=np.bool_)
+    _zbuffer_kernel(_np(x), _np(y), _np(z), _np(faces), int(h), int(w), bool(cull), zbuf, back)
+    return torch.from_numpy(zbuf), torch.from_numpy(back)
+
+
+def covered(zbuf: torch.Tensor, h: int, w: int):
+    """The covered pixels of a z-buffer, in pixel order: (pix, face, view, row, col) int64 (P,), ids int32 (B*H*W,)."""
+    nb = zbuf.shape[0] // (h * w)
+    return tuple(torch.from_numpy(a) for a in _covered_kernel(_np(zbuf), nb, int(h), int(w)))
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().contiguous().numpy()
