@@ -199,3 +199,35 @@ def test_refine_stage_writes_outputs(tmp_path, case):
     assert rows[-1]["step"] == 20 and "loss" in rows[-1]
     assert job.path("refine/previews/preview.ply").exists()
     assert any(e.preview for e in events)
+
+
+def test_a_cropped_render_is_the_window_of_the_full_render():
+    """ViewRenderer(crop_to=...) renders only the window holding the mesh and the box: the same
+    pixels, values and vertex gradients as the full image."""
+    from meshrefine_core.refine.views import ViewRenderer
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    v0 = torch.tensor(m.vertices, dtype=torch.float32) + torch.tensor([0.1, 0.0, -0.05])
+    f = torch.tensor(m.faces)
+    rig = CameraRig.fit(np.asarray(m.vertices) * 1.5)
+    r = ViewRenderer(rig)
+    views = torch.tensor([0, 2, 5])
+    weights = torch.randn(3, 96, 96, 4, generator=torch.Generator().manual_seed(0))
+    v = v0.clone().requires_grad_(True)
+    full = r.render(v, f, 96, views, face_weight=0.5)
+    (full * weights).sum().backward()
+    g_full = v.grad.clone()
+    v.grad = None
+    crop = r.render(v, f, 96, views, face_weight=0.5, crop_to=(40, 60, 10, 30))
+    r0, r1, c0, c1 = r.last_box
+    assert (r1 - r0, c1 - c0) == tuple(crop.shape[1:3]) and (r1 - r0) * (c1 - c0) < 0.7 * 96 * 96
+    assert r0 <= 40 and r1 >= 60 and c0 <= 10 and c1 >= 30
+    # the window's pixel coordinates round differently: a pixel centre on an edge may flip (≤ 0.2 %)
+    differs = (crop - full[:, r0:r1, c0:c1]).abs().amax(-1) > 1e-5
+    assert differs.sum() <= max(2, int(0.002 * (full[..., 3] > 0).sum()))
+    assert full[:, :r0].abs().sum() == 0 and full[:, r1:].abs().sum() == 0
+    assert full[:, :, :c0].abs().sum() == 0 and full[:, :, c1:].abs().sum() == 0
+    (crop * weights[:, r0:r1, c0:c1]).sum().backward()
+    cos = torch.nn.functional.cosine_similarity(v.grad.reshape(1, -1), g_full.reshape(1, -1))
+    off = ((v.grad - g_full).abs() > 0.05 * float(g_full.abs().max())).any(1)
+    assert float(cos) > 0.99 and off.float().mean() < 0.02  # only the flipped pixels' vertices differ

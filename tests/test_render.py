@@ -32,6 +32,18 @@ from meshrefine_core.render import (
 )
 
 
+@pytest.fixture(autouse=True, params=["compiled", "torch"])
+def kernels(request, monkeypatch):
+    """Every test runs on both CPU paths: the compiled kernels and the plain-torch code (what CUDA/MPS run)."""
+    from meshrefine_core.render import cpu_kernels
+
+    if request.param == "torch":
+        monkeypatch.setenv("MESHREFINE_KERNELS", "torch")
+    elif not cpu_kernels.enabled():
+        pytest.skip("numba kernels unavailable")
+    return request.param
+
+
 def sphere(sub=4, r=0.4, rot_seed=None, dtype=torch.float32):
     m = trimesh.creation.icosphere(subdivisions=sub)
     v = m.vertices * r

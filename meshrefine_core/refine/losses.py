@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from ..render import cpu_kernels
+
 
 def sobel(x: torch.Tensor, scale: float = 0.125) -> tuple[torch.Tensor, torch.Tensor]:
     """Sobel (∂/∂x, ∂/∂y) of a channel-first (B, C, H, W) image, each (B, C, H − 2, W − 2).
@@ -66,18 +68,34 @@ def refine_losses(
     w_grad: float = 1.0,
     w_sil: float = 1.0,
     box: tuple[int, int, int, int] | None = None,
+    full_size: tuple[int, int] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``pred``/``target`` (B, H, W, 4) [normal·mask, mask]; ``view_weights`` (B,). Returns (total, terms).
 
     Terms are means over the whole image, computed inside ``box`` (r0, r1, c0, c1) only, which
     must hold every pixel where either image is nonzero with a 2-pixel margin (outside it both
     images are 0, and so are their gradients); by default it is found from the images.
+    ``full_size`` (H, W): the images are a window of larger ones (with that same margin), and
+    the means are over the larger images.
     """
     b, h, w, _ = pred.shape
+    if full_size is not None:
+        h, w = full_size
     vw = view_weights / view_weights.sum().clamp_min(1e-12)
     if box is None:
         box = union_box(foreground_box(pred[..., 3]), foreground_box(target.abs().sum(-1)))
     rs, cs = slice(box[0], box[1]), slice(box[2], box[3])
+    if pred.device.type == "cpu" and cpu_kernels.enabled():  # one compiled pass, forward and backward
+        whole = tuple(box) == (0, pred.shape[1], 0, pred.shape[2])
+        sums = _L1Sums.apply(pred if whole else pred[:, rs, cs], target if whole else target[:, rs, cs])
+        l_n = (sums[:, 0] * vw).sum() / (3 * h * w)
+        l_s = (sums[:, 1] * vw).sum() / (h * w)
+        l_g = (sums[:, 2] * vw).sum() * (0.125 / (2 * 3 * (h - 2) * (w - 2)))
+        total = w_normal * l_n + w_sil * l_s + (w_grad * l_g if w_grad else 0.0)
+        terms = {"normal": l_n, "sil": l_s}
+        if w_grad:
+            terms["grad"] = l_g
+        return total, terms
     d = (pred[:, rs, cs] - target[:, rs, cs]).permute(0, 3, 1, 2)  # (B, 4, h', w'): slices stay contiguous
     dn = d[:, :3].contiguous()
     l_n = (dn.abs().sum(dim=(1, 2, 3)) * vw).sum() / (3 * h * w)
@@ -91,3 +109,18 @@ def refine_losses(
         terms["grad"] = l_g
         total = total + w_grad * l_g
     return total, terms
+
+
+class _L1Sums(torch.autograd.Function):
+    """Per-view sums (B, 3) of |Δn|, |Δmask| and |Sobel Δn| for ``pred`` vs ``target`` (B, H, W, 4), compiled (CPU)."""
+
+    @staticmethod
+    def forward(ctx, pred, target):
+        sums, diff = cpu_kernels.l1_sums_forward(pred, target)
+        ctx.save_for_backward(diff)
+        return sums
+
+    @staticmethod
+    def backward(ctx, g):
+        (diff,) = ctx.saved_tensors
+        return cpu_kernels.l1_sums_backward(diff, g), None

@@ -27,7 +27,7 @@ from ..progress import CancelToken, ProgressCallback, ProgressEvent
 from ..remesh import MeshOptimizer, MeshOptimizerParams
 from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
-from .losses import foreground_box, refine_losses, union_box
+from .losses import foreground_box, refine_losses
 from .params import RefineParams
 from .targets import RefineTargets
 from .views import ViewRenderer
@@ -153,9 +153,11 @@ def refine_mesh(
             views, tgt_v, w_v = None, tgt, view_w
 
         opt.zero_grad()
-        pred = renderer.render(opt.vertices, opt.faces, res, views, topo, face_weight=p.face_normal_weight)
-        box = union_box(renderer.last_box, target_box[res])
-        total, parts = refine_losses(pred, tgt_v, w_v, p.w_normal, p.w_grad, p.w_sil, box)
+        pred = renderer.render(opt.vertices, opt.faces, res, views, topo, face_weight=p.face_normal_weight,
+                               crop_to=target_box[res])
+        r0, r1, c0, c1 = renderer.last_box  # the window rendered: it holds the mesh and the targets' foreground
+        total, parts = refine_losses(pred, tgt_v[:, r0:r1, c0:c1], w_v, p.w_normal, p.w_grad, p.w_sil,
+                                     box=(0, r1 - r0, 0, c1 - c0), full_size=(res, res))
         (total * p.loss_scale).backward()
         if opt.vertices.grad is not None:  # one bad pixel must not poison the optimizer state
             torch.nan_to_num_(opt.vertices.grad, nan=0.0, posinf=0.0, neginf=0.0)

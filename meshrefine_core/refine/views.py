@@ -18,6 +18,19 @@ from ..render import (MeshTopology, antialias_compact, interpolate_compact, mesh
                       rasterize_compact, render_views, to_image, transform_pos)
 
 
+def window_matrix(box: tuple[int, int, int, int], resolution: int | Sequence[int]) -> np.ndarray:
+    """(4, 4) clip-space map that turns a render of the full ``resolution`` into one of the pixel
+    window ``box`` = (r0, r1, c0, c1) alone: pixel (i, j) of the window is pixel (r0 + i, c0 + j)
+    of the full image. Linear in clip coordinates, so exact for orthographic and perspective views."""
+    h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
+    r0, r1, c0, c1 = box
+    hh, ww = r1 - r0, c1 - c0
+    m = np.eye(4)
+    m[0, 0], m[0, 3] = w / ww, (w - 2.0 * c0) / ww - 1.0  # x' = x·W/W' + w·((W − 2c0)/W' − 1)
+    m[1, 1], m[1, 3] = h / hh, 1.0 - (h - 2.0 * r0) / hh  # y' = y·H/H' + w·(1 − (H − 2r0)/H')
+    return m
+
+
 def _pixel_box(pos: torch.Tensor, resolution, margin: int = 3) -> tuple[int, int, int, int]:
     """(r0, r1, c0, c1) pixel box holding every projected vertex of every view, plus ``margin``."""
     h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
@@ -53,15 +66,33 @@ class ViewRenderer:
         topology: MeshTopology | None = None,
         cull_backfaces: bool = False,
         face_weight: float = 0.0,
+        crop_to: tuple[int, int, int, int] | None = None,
     ) -> torch.Tensor:
         """(B, H, W, 4) [normal·mask (start frame), mask] of ``views`` (indices; default all six).
 
         ``cull_backfaces`` is exact (and faster) for closed, outward-oriented meshes only.
         ``face_weight`` in [0, 1] blends the flat face normal into the interpolated one.
+        With ``crop_to`` (a pixel box (r0, r1, c0, c1), e.g. the targets' foreground) only the
+        window holding that box and the whole mesh (3 px margin) is rendered: outside it the
+        image is background anyway, and every per-pixel pass, forward and backward, shrinks.
+        ``last_box`` is the window rendered (the full image without ``crop_to``).
         """
         mvp = self.mvp if views is None else self.mvp.index_select(0, views)
         pos = transform_pos(mvp, verts)
-        self.last_box = _pixel_box(pos.detach(), resolution)
+        h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
+        if crop_to is not None:
+            box = _pixel_box(pos.detach(), resolution)
+            box = crop_to if box[1] <= box[0] or box[3] <= box[2] else (
+                min(box[0], crop_to[0]), max(box[1], crop_to[1]), min(box[2], crop_to[2]), max(box[3], crop_to[3]))
+            if box[1] > box[0] and box[3] > box[2] and (box[1] - box[0], box[3] - box[2]) != (h, w):
+                win = torch.as_tensor(window_matrix(box, (h, w)), dtype=pos.dtype, device=pos.device)
+                pos = pos @ win.t()
+                resolution = (box[1] - box[0], box[3] - box[2])
+            else:
+                box = (0, h, 0, w)
+        else:
+            box = (0, h, 0, w)
+        self.last_box = box
         cache = rasterize_compact(pos, faces, resolution, cull_backfaces)
         vn, fn = mesh_normals(verts, faces)  # world frame; rotated per pixel below (channel-first is fast)
         self.last_vertex_normals = vn.detach()

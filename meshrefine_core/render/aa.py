@@ -213,7 +213,8 @@ def _crossings(cache, pos: torch.Tensor, faces: torch.Tensor, topology: MeshTopo
         vc_e = vc_.index_select(0, edge)
         u_at_c = ua + (vc_e - va) * (ub - ua) / (vb - va)
         c_left = uc_e < u_at_c  # the face lies toward smaller u: the inner pixel is u0
-        vi, u0i = v.long(), u0.long().clamp(min=0)
+        vi = v.long()
+        u0i = torch.minimum(u0.clamp(min=0), su - 2).long()  # pairs off the image (not inside) stay indexable
         bview = view.index_select(0, edge)
         step = torch.where(st, 1, w)
         p_left = torch.where(st, (bview * h + vi) * w + u0i, (bview * h + u0i) * w + vi)

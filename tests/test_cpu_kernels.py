@@ -1,0 +1,162 @@
+"""The compiled CPU kernels compute what the plain-torch rasteriser computes (the path CUDA/MPS run)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from meshrefine_core.cameras import CameraRig
+from meshrefine_core.render import (cpu_kernels, mesh_normals, mesh_topology, perspective_camera, rasterize,
+                                    render_camera, render_views, transform_pos)
+from meshrefine_core.render import aa
+from meshrefine_core.render.geometry import face_normals, vertex_normals
+
+pytestmark = pytest.mark.skipif(not cpu_kernels.enabled(), reason="numba kernels unavailable")
+
+
+def _scene(kind: str):
+    gen = np.random.default_rng(3)
+    if kind == "bumpy":
+        m = trimesh.creation.icosphere(subdivisions=4, radius=0.4)
+        v = m.vertices * (1 + 0.08 * gen.standard_normal((len(m.vertices), 1)))
+    elif kind == "two":
+        a = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+        a.apply_translation((0.12, -0.2, 0.05))
+        b = trimesh.creation.box((0.5, 0.3, 0.4))
+        b.apply_translation((-0.1, 0.15, 0.0))
+        m = trimesh.util.concatenate([a, b])
+        v = m.vertices
+    else:  # an open, noisy sheet: boundaries, both sides seen, slivers
+        m = trimesh.creation.annulus(0.1, 0.45, 0.05, sections=48)
+        m = trimesh.Trimesh(m.vertices, m.faces[: len(m.faces) // 2])
+        v = m.vertices + 0.01 * gen.standard_normal(m.vertices.shape)
+    return torch.tensor(v, dtype=torch.float32), torch.tensor(m.faces, dtype=torch.int64)
+
+
+def _both(fn, monkeypatch):
+    """fn() on the compiled path, then on the torch path."""
+    a = fn()
+    with monkeypatch.context() as m:
+        m.setenv("MESHREFINE_KERNELS", "torch")
+        assert not cpu_kernels.enabled()
+        b = fn()
+    return a, b
+
+
+def test_the_switch(monkeypatch):
+    assert cpu_kernels.enabled()
+    monkeypatch.setenv("MESHREFINE_KERNELS", "torch")
+    assert not cpu_kernels.enabled()
+
+
+@pytest.mark.parametrize("kind", ["bumpy", "two", "open"])
+@pytest.mark.parametrize("cull", [False, True])
+def test_rasterize_matches_the_torch_path(kind, cull, monkeypatch):
+    v, f = _scene(kind)
+    rig = CameraRig.fit(v.numpy(), resolution=80)
+    pos = transform_pos(torch.tensor(rig.mvp(), dtype=torch.float32), v)
+    a, b = _both(lambda: rasterize(pos, f, 80, cull_backfaces=cull), monkeypatch)
+    same = a[..., 3] == b[..., 3]
+    covered = (a[..., 3] > 0) | (b[..., 3] > 0)
+    # the paths differ only in rounding: a pixel centre on a shared edge may go to either face
+    assert (~same).sum() <= max(3, int(0.002 * covered.sum()))
+    assert covered.sum() > 1000
+    assert torch.allclose(a[same], b[same], atol=2e-5)
+    ca, cb = a._meshrefine_cache, b._meshrefine_cache
+    assert torch.equal(ca.backfacing, cb.backfacing)
+
+
+def test_perspective_with_clipped_vertices_matches(monkeypatch):
+    v, f = _scene("bumpy")
+    w2c, proj = perspective_camera(0.7, 0.3, distance=0.55, fov_y=1.2)  # the camera sits inside the bumps' reach
+    out = _both(lambda: render_camera(v, f, w2c, proj, 64, depth=True), monkeypatch)
+    ia, ib = out[0]["ids"], out[1]["ids"]
+    assert (ia != ib).sum() <= 3 and (ia > 0).sum() > 500
+    ok = ia == ib
+    assert torch.allclose(out[0]["depth"][ok], out[1]["depth"][ok], atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["bumpy", "two", "open"])
+def test_silhouette_crossings_match_the_torch_path(kind, monkeypatch):
+    v, f = _scene(kind)
+    rig = CameraRig.fit(v.numpy(), resolution=96)
+    pos = transform_pos(torch.tensor(rig.mvp(), dtype=torch.float32), v)
+    rast = rasterize(pos, f, 96)
+    cache, topo = rast._meshrefine_cache, mesh_topology(f, len(v))
+    a, b = _both(lambda: aa._crossings(cache, pos, f, topo, 96, 96), monkeypatch)
+    assert len(a[0]) > 200
+
+    def rows(c):  # order-free comparison: one row per crossing
+        inner, outer, ea, eb, steep, line, flip = c
+        return sorted(zip(inner.tolist(), outer.tolist(), ea.tolist(), eb.tolist(), steep.tolist(), line.tolist(), flip.tolist()))
+
+    assert rows(a) == rows(b)
+
+
+@pytest.mark.parametrize("kind", ["bumpy", "two", "open"])
+def test_render_and_its_gradients_match_the_torch_path(kind, monkeypatch):
+    v0, f = _scene(kind)
+    rig = CameraRig.fit(v0.numpy(), resolution=64)
+    topo = mesh_topology(f, len(v0))
+    weights = torch.randn(6, 64, 64, 4, generator=torch.Generator().manual_seed(0))
+
+    def run():
+        v = v0.clone().requires_grad_(True)
+        out = render_views(v, f, rig, 64, topology=topo, depth=False)
+        img = torch.cat([out["normals"], out["mask"][..., None]], -1)
+        (img * weights).sum().backward()
+        return img.detach(), v.grad
+
+    (ia, ga), (ib, gb) = _both(run, monkeypatch)
+    assert (ia - ib).abs().amax(-1).gt(1e-3).float().mean() < 0.002  # edge-tie pixels only
+    assert torch.allclose(ga, gb, rtol=0.05, atol=0.05 * float(gb.abs().max()))
+    assert float(torch.nn.functional.cosine_similarity(ga.reshape(1, -1), gb.reshape(1, -1))) > 0.99
+
+
+def test_mesh_normals_match_the_torch_formulas_and_finite_differences(monkeypatch):
+    m = trimesh.creation.icosphere(subdivisions=2)
+    v = torch.tensor(m.vertices, dtype=torch.float64) + 0.05 * torch.randn(len(m.vertices), 3, dtype=torch.float64,
+                                                                         generator=torch.Generator().manual_seed(1))
+    f = torch.tensor(m.faces)
+    v[f[0, 1]] = v[f[0, 0]]  # a degenerate face: its normal's gradient must stay bounded
+    v.requires_grad_(True)
+    vn, fn = mesh_normals(v, f)
+    assert torch.allclose(vn, vertex_normals(v, f), atol=1e-12)
+    ok = face_normals(v.detach(), f, normalize=False).norm(dim=1) > 1e-9
+    assert torch.allclose(fn[ok], face_normals(v, f)[ok], atol=1e-10)
+    gvn, gfn = torch.randn_like(vn), torch.randn_like(fn)
+    (ga,) = torch.autograd.grad((vn * gvn).sum() + (fn * gfn).sum(), v)
+    with monkeypatch.context() as mp:
+        mp.setenv("MESHREFINE_KERNELS", "torch")
+        vt, ft = mesh_normals(v, f)
+        (gb,) = torch.autograd.grad((vt * gvn).sum() + (ft * gfn).sum(), v)
+    assert torch.allclose(ga, gb, atol=1e-8) and torch.isfinite(ga).all()
+    keep = face_normals(v.detach(), f, normalize=False).norm(dim=1) > 1e-9  # the two faces on the collapsed edge go
+    assert int((~keep).sum()) == 2
+    assert torch.autograd.gradcheck(lambda x: mesh_normals(x, f[keep]), (v.detach().clone().requires_grad_(True),))
+
+
+def test_stage3_loss_matches_the_torch_path_and_finite_differences(monkeypatch):
+    from meshrefine_core.refine.losses import _L1Sums, refine_losses
+
+    gen = torch.Generator().manual_seed(0)
+    pred = torch.zeros(3, 30, 26, 4, dtype=torch.float64)
+    pred[:, 3:-3, 3:-3] = torch.randn(3, 24, 20, 4, generator=gen, dtype=torch.float64)
+    full_target = torch.zeros(3, 40, 40, 4, dtype=torch.float64)
+    full_target[:, 8:30, 6:28] = torch.randn(3, 22, 22, 4, generator=gen, dtype=torch.float64)
+    target = full_target[:, 5:35, 4:30]  # a strided window, as stage 3 passes it
+    vw = torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64)
+
+    def run():
+        p = pred.clone().requires_grad_(True)
+        total, parts = refine_losses(p, target, vw, 1.0, 0.7, 2.0, box=(0, 30, 0, 26), full_size=(40, 40))
+        total.backward()
+        return float(total), {k: float(x) for k, x in parts.items()}, p.grad
+
+    (ta, pa, ga), (tb, pb, gb) = _both(run, monkeypatch)
+    assert ta == pytest.approx(tb, rel=1e-12) and pa == pytest.approx(pb, rel=1e-12)
+    assert torch.allclose(ga, gb, atol=1e-12)
+    small = pred[:2, 2:11, 3:14].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: _L1Sums.apply(x, target[:2, 2:11, 3:14]), (small,))
