@@ -22,6 +22,7 @@ REQUIREMENTS = [
     "trimesh>=4.4",
     "scipy>=1.11",
     "kornia>=0.7",
+    "numba>=0.59",
     "xatlas>=0.0.9",
     "pillow>=10",
     "tqdm>=4.66",

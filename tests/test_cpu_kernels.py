@@ -153,7 +153,7 @@ def test_stage3_loss_matches_the_torch_path_and_finite_differences(monkeypatch):
         p = pred.clone().requires_grad_(True)
         total, parts = refine_losses(p, target, vw, 1.0, 0.7, 2.0, box=(0, 30, 0, 26), full_size=(40, 40))
         total.backward()
-        return float(total), {k: float(x) for k, x in parts.items()}, p.grad
+        return float(total.detach()), {k: float(x.detach()) for k, x in parts.items()}, p.grad
 
     (ta, pa, ga), (tb, pb, gb) = _both(run, monkeypatch)
     assert ta == pytest.approx(tb, rel=1e-12) and pa == pytest.approx(pb, rel=1e-12)

@@ -115,7 +115,7 @@ def refine_mesh(
         lr=p.lr, betas=p.betas, nu_ref=p.nu_ref, gain=p.gain, laplacian_weight=p.laplacian_weight,
         edge_len_lims=(floor_for(res_at(0)), p.edge_len_lims[1]), edge_len_tol=p.edge_len_tol,
         max_vertices=max(4, p.max_faces // 2)))
-    topo = renderer.topology(opt.faces, opt.vertices.shape[0])
+    topo = renderer.topology(opt.faces, opt.vertices.shape[0], opt.topology)
     log: list[dict] = []
     if repair.changed:
         log.append({"step": 0, "repair": asdict(repair)})
@@ -174,7 +174,7 @@ def refine_mesh(
             if band is not None and ((it + 1) % (5 * p.remesh_interval) == 0 or last):
                 clamped = band.project_(opt.vertices.data)
             opt.remesh()
-            topo = renderer.topology(opt.faces, opt.vertices.shape[0])
+            topo = renderer.topology(opt.faces, opt.vertices.shape[0], opt.topology)
         step = it + 1
         preview = None
         if snapshot is not None and p.snapshot_every > 0 and (step % p.snapshot_every == 0 or last):

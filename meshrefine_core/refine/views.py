@@ -54,8 +54,8 @@ class ViewRenderer:
         self.view_dirs = torch.as_tensor(dirs, dtype=dtype, device=device)  # (6, 3) world, camera looks along
         self.pixel_size = float(rig.ortho_scale)  # frame width in world units; / resolution per pixel
 
-    def topology(self, faces: torch.Tensor, num_vertices: int) -> MeshTopology:
-        return mesh_topology(faces, num_vertices)
+    def topology(self, faces: torch.Tensor, num_vertices: int, edge_topology=None) -> MeshTopology:
+        return mesh_topology(faces, num_vertices, edge_topology)
 
     def render(
         self,

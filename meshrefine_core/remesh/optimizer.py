@@ -91,6 +91,7 @@ class MeshOptimizer:
         """Directed neighbour pairs (i ← j) of the Laplacian; boundary vertices use only
         their boundary neighbours, so open boundaries are smoothed as curves, not shrunk."""
         topo = build_topology(self.faces, self.vertices.shape[0])
+        self.topology = topo  # the current faces' edge topology, for whoever needs it (stage 3's renderer)
         e = topo.edges
         bnd_v = topo.boundary_vertices()
         bnd_e = topo.is_boundary_edge

@@ -37,41 +37,31 @@ class MeshTopology:
         return faces.shape == self.faces.shape and (faces is self.faces or bool(torch.equal(faces.to(self.faces), self.faces)))
 
 
-def mesh_topology(faces: torch.Tensor, num_vertices: int | None = None) -> MeshTopology:
-    """Build the :class:`MeshTopology` of ``faces`` (F, 3). Vectorised: one sort of 3F int64 keys."""
+def mesh_topology(faces: torch.Tensor, num_vertices: int | None = None, edge_topology=None) -> MeshTopology:
+    """Build the :class:`MeshTopology` of ``faces`` (F, 3), from the remesher's sort-based edge
+    topology (:func:`~meshrefine_core.remesh.topology.build_topology`); pass ``edge_topology``
+    when one of these ``faces`` is at hand (the optimizer keeps one after each remesh)."""
+    from ..remesh.topology import build_topology
+
     if not isinstance(faces, torch.Tensor):
         faces = torch.as_tensor(faces)
     nv = int(num_vertices) if num_vertices is not None else (int(faces.max()) + 1 if faces.numel() else 0)
     faces = check_faces(faces, nv, faces.device)
-    nf = faces.shape[0]
-    dev = faces.device
-    a = faces[:, [1, 2, 0]].t().reshape(-1)  # corner-major: edge opposite corner k runs v[k+1] -> v[k+2]
-    b = faces[:, [2, 0, 1]].t().reshape(-1)
-    lo, hi = torch.minimum(a, b), torch.maximum(a, b)
-    key = lo * max(nv, 1) + hi
-    uniq, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
-    ne = len(uniq)
-    edges = torch.stack([torch.div(uniq, max(nv, 1), rounding_mode="floor"), uniq % max(nv, 1)], 1)
-    order = torch.argsort(inverse, stable=True)  # face-edge slots grouped by edge
-    first = torch.cumsum(counts, 0) - counts
-    slot_face = torch.arange(nf, device=dev).repeat(3)  # slot s = k * F + f
-    forward = a < b  # traversal direction of each face-edge slot
-    s0 = order[first]
-    has2 = counts >= 2
-    s1 = order[torch.where(has2, first + 1, first)]
-    f0 = slot_face[s0]
-    f1 = torch.where(has2, slot_face[s1], torch.full_like(f0, -1))
-    flip = has2 & (forward[s0] == forward[s1])
-    corner0 = torch.div(s0, max(nf, 1), rounding_mode="floor")  # slot s = k * F + f: edge opposite corner k
+    t = edge_topology if edge_topology is not None else build_topology(faces, nv)
+    if t.num_vertices != nv or t.face_edges.shape[0] != faces.shape[0]:
+        raise ValueError("edge_topology was built for another mesh")
+    start = faces.reshape(-1)  # half-edge 3f + k starts at corner k
+    he0, he1 = t.edge_halfedges.unbind(1)
+    two = t.edge_count >= 2
     return MeshTopology(
         num_vertices=nv,
         faces=faces,
-        edges=edges,
-        face_edges=inverse.view(3, nf),
-        edge_faces=torch.stack([f0, f1]),
-        edge_opposite=faces[f0, corner0],
-        always=counts != 2,
-        flip=flip,
+        edges=t.edges,
+        face_edges=t.face_edges[:, [1, 2, 0]].t().contiguous(),  # opposite corner k = half-edge k + 1
+        edge_faces=t.edge_faces.t().contiguous(),
+        edge_opposite=t.edge_opposite[:, 0].contiguous(),
+        always=t.edge_count != 2,
+        flip=two & (start.index_select(0, he0) == start.index_select(0, he1.clamp_min(0))),
     )
 
 
