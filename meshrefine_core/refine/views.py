@@ -78,21 +78,21 @@ class ViewRenderer:
         ``last_box`` is the window rendered (the full image without ``crop_to``).
         """
         mvp = self.mvp if views is None else self.mvp.index_select(0, views)
-        pos = transform_pos(mvp, verts)
         h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
+        box = (0, h, 0, w)
         if crop_to is not None:
-            box = _pixel_box(pos.detach(), resolution)
-            box = crop_to if box[1] <= box[0] or box[3] <= box[2] else (
-                min(box[0], crop_to[0]), max(box[1], crop_to[1]), min(box[2], crop_to[2]), max(box[3], crop_to[3]))
-            if box[1] > box[0] and box[3] > box[2] and (box[1] - box[0], box[3] - box[2]) != (h, w):
-                win = torch.as_tensor(window_matrix(box, (h, w)), dtype=pos.dtype, device=pos.device)
-                pos = pos @ win.t()
+            with torch.no_grad():  # x, y, w rows only: where the mesh lands
+                rows = mvp[:, [0, 1, 3]].reshape(-1, 4)
+                xyw = (rows[:, :3] @ verts.detach().t() + rows[:, 3:]).view(mvp.shape[0], 3, -1).transpose(1, 2)
+            mb = _pixel_box(torch.cat([xyw[..., :2], xyw[..., :1] * 0, xyw[..., 2:]], -1), resolution)
+            b = crop_to if mb[1] <= mb[0] or mb[3] <= mb[2] else (
+                min(mb[0], crop_to[0]), max(mb[1], crop_to[1]), min(mb[2], crop_to[2]), max(mb[3], crop_to[3]))
+            if b[1] > b[0] and b[3] > b[2] and (b[1] - b[0], b[3] - b[2]) != (h, w):
+                box = b
+                mvp = torch.as_tensor(window_matrix(box, (h, w)), dtype=mvp.dtype, device=mvp.device) @ mvp
                 resolution = (box[1] - box[0], box[3] - box[2])
-            else:
-                box = (0, h, 0, w)
-        else:
-            box = (0, h, 0, w)
         self.last_box = box
+        pos = transform_pos(mvp, verts)
         cache = rasterize_compact(pos, faces, resolution, cull_backfaces)
         vn, fn = mesh_normals(verts, faces)  # world frame; rotated per pixel below (channel-first is fast)
         self.last_vertex_normals = vn.detach()

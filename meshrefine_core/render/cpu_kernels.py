@@ -444,6 +444,21 @@ if numba is not None:
                         grad[b, i, j, c] = out[b, c, i, j]
 
 
+    @njit(cache=True, parallel=True, nogil=True)
+    def _transform_fwd_kernel(v, m, out):  # pragma: no cover - compiled
+        for b in prange(m.shape[0]):
+            for i in range(v.shape[0]):
+                x, y, z = v[i, 0], v[i, 1], v[i, 2]
+                for r in range(4):
+                    out[b, i, r] = m[b, r, 0] * x + m[b, r, 1] * y + m[b, r, 2] * z + m[b, r, 3]
+
+    @njit(cache=True, nogil=True)
+    def _transform_bwd_kernel(g, m, out):  # pragma: no cover - compiled
+        for b in range(m.shape[0]):
+            for i in range(g.shape[1]):
+                for c in range(3):
+                    out[i, c] += m[b, 0, c] * g[b, i, 0] + m[b, 1, c] * g[b, i, 1] + m[b, 2, c] * g[b, i, 2] + m[b, 3, c] * g[b, i, 3]
+
 def crossings(x, y, z, topology, backfacing, ids, zbuf, nb: int, nv: int, h: int, w: int, centre_eps: float,
               depth_tol: float):
     """The antialiasing pass's (pixel pair, silhouette edge) crossings, as ``aa._crossings`` returns them.
@@ -479,6 +494,20 @@ def l1_sums_backward(diff: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     grad = np.empty((b, h, w, 4), out.dtype)
     _l1_sums_bwd_kernel(diff.numpy(), _np(g.to(torch.float64)), out, grad)
     return torch.from_numpy(grad)
+
+
+def transform_forward(verts: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """(B, V, 4) clip positions of ``verts`` (V, 3) under the (B, 4, 4) matrices ``m``."""
+    out = torch.empty(m.shape[0], verts.shape[0], 4, dtype=verts.dtype)
+    _transform_fwd_kernel(_np(verts), _np(m.to(verts.dtype)), out.numpy())
+    return out
+
+
+def transform_backward(g: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Gradient (V, 3) of the vertices from that of :func:`transform_forward`'s output."""
+    out = torch.zeros(g.shape[1], 3, dtype=g.dtype)
+    _transform_bwd_kernel(_np(g), _np(m.to(g.dtype)), out.numpy())
+    return out
 
 
 def normals_forward(verts: torch.Tensor, faces: torch.Tensor, eps: float):

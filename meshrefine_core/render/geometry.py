@@ -30,8 +30,24 @@ def transform_pos(mvp, verts: torch.Tensor) -> torch.Tensor:
     """World vertices (V, 3) under (B, 4, 4) or (4, 4) world->clip matrices -> clip positions (B, V, 4)."""
     verts = check_verts(verts)
     m = as_matrices(mvp, verts)
+    if verts.device.type == "cpu" and not m.requires_grad and cpu_kernels.enabled():
+        return _TransformPos.apply(verts, m)  # torch's skinny batched matmul is slow on CPU, backward more so
     # (V, 3) @ (B, 3, 4) + translation row: one batched matmul, no (V, 4) homogeneous copy
     return torch.matmul(verts, m[:, :, :3].transpose(1, 2)) + m[:, None, :, 3]
+
+
+class _TransformPos(torch.autograd.Function):
+    """Compiled :func:`transform_pos` (CPU), differentiable in the vertices only."""
+
+    @staticmethod
+    def forward(ctx, verts, m):
+        ctx.save_for_backward(m)
+        return cpu_kernels.transform_forward(verts.detach(), m)
+
+    @staticmethod
+    def backward(ctx, g):
+        (m,) = ctx.saved_tensors
+        return cpu_kernels.transform_backward(g, m), None
 
 
 def _face_normals_t(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
