@@ -31,12 +31,15 @@ def window_matrix(box: tuple[int, int, int, int], resolution: int | Sequence[int
     return m
 
 
-def _pixel_box(pos: torch.Tensor, resolution, margin: int = 3) -> tuple[int, int, int, int]:
-    """(r0, r1, c0, c1) pixel box holding every projected vertex of every view, plus ``margin``."""
+def _pixel_box(mvp: torch.Tensor, verts: torch.Tensor, resolution, margin: int = 3) -> tuple[int, int, int, int]:
+    """(r0, r1, c0, c1) pixel box holding every vertex projected by every (B, 4, 4) ``mvp``, plus ``margin``."""
     h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
-    ndc = pos[..., :2] / pos[..., 3:]
-    lo = ndc.reshape(-1, 2).amin(0).tolist()
-    hi = ndc.reshape(-1, 2).amax(0).tolist()
+    with torch.no_grad():  # the x, y, w rows only, channel-first: (B, 3, V)
+        rows = mvp[:, [0, 1, 3]]
+        xyw = torch.baddbmm(rows[:, :, 3:], rows[:, :, :3], verts.detach().t().expand(len(mvp), -1, -1))
+        ndc = xyw[:, :2] / xyw[:, 2:]
+        lo = ndc.amin(dim=(0, 2)).tolist()
+        hi = ndc.amax(dim=(0, 2)).tolist()
     c0, c1 = (lo[0] + 1) * 0.5 * w, (hi[0] + 1) * 0.5 * w
     r0, r1 = (1 - hi[1]) * 0.5 * h, (1 - lo[1]) * 0.5 * h
     clamp = lambda x, n: int(min(max(x, 0), n))  # noqa: E731
@@ -81,10 +84,7 @@ class ViewRenderer:
         h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
         box = (0, h, 0, w)
         if crop_to is not None:
-            with torch.no_grad():  # x, y, w rows only: where the mesh lands
-                rows = mvp[:, [0, 1, 3]].reshape(-1, 4)
-                xyw = (rows[:, :3] @ verts.detach().t() + rows[:, 3:]).view(mvp.shape[0], 3, -1).transpose(1, 2)
-            mb = _pixel_box(torch.cat([xyw[..., :2], xyw[..., :1] * 0, xyw[..., 2:]], -1), resolution)
+            mb = _pixel_box(mvp, verts, resolution)  # where the mesh lands
             b = crop_to if mb[1] <= mb[0] or mb[3] <= mb[2] else (
                 min(mb[0], crop_to[0]), max(mb[1], crop_to[1]), min(mb[2], crop_to[2]), max(mb[3], crop_to[3]))
             if b[1] > b[0] and b[3] > b[2] and (b[1] - b[0], b[3] - b[2]) != (h, w):

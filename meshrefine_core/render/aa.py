@@ -28,7 +28,7 @@ import torch
 from ..errors import InputError
 from . import cpu_kernels
 from .interp import covered_pixels
-from .raster import _DEPTH_SCALE, check_faces, check_pos, screen_coords
+from .raster import _DEPTH_SCALE, cached_screen_coords, check_faces, check_pos, screen_coords
 from .topology import MeshTopology, mesh_topology, silhouette_edges
 
 #: nvdiffrast's tolerance: an edge within 1/16 px of a pixel centre may leave that pixel uncovered.
@@ -88,7 +88,7 @@ def antialias_compact(color, cache, pos_clip: torch.Tensor, faces: torch.Tensor,
         return out if many else out[0]
     inner, outer, ea, eb, steep, v, flip = found
     # Differentiable part: where the edge (ea, eb) crosses the pixel row (steep edges) or column v.
-    x, y, _, _ = screen_coords(pos, h, w)
+    x, y, _, _ = cached_screen_coords(cache, pos, h, w)
     xf, yf = x.reshape(-1), y.reshape(-1)
     xa, ya, xb, yb = xf.index_select(0, ea), yf.index_select(0, ea), xf.index_select(0, eb), yf.index_select(0, eb)
     ua, va = torch.where(steep, xa, ya), torch.where(steep, ya, xa)  # u: across the pair, v: scan line
@@ -166,7 +166,7 @@ def _crossings(cache, pos: torch.Tensor, faces: torch.Tensor, topology: MeshTopo
     nv = pos.shape[1]
     dev = pos.device
     if dev.type == "cpu" and cache.zbuf is not None and cpu_kernels.enabled():
-        x, y, z, _ = screen_coords(pos.detach(), h, w)
+        x, y, z, _ = (t.detach() for t in cached_screen_coords(cache, pos, h, w))
         return cpu_kernels.crossings(x.reshape(-1), y.reshape(-1), z.reshape(-1), topology,
                                      _backfacing(cache, pos, faces, h, w), cache.ids, cache.zbuf, b, nv, h, w, _CENTRE_EPS,
                                      _DEPTH_TOL)

@@ -459,6 +459,73 @@ if numba is not None:
                 for c in range(3):
                     out[i, c] += m[b, 0, c] * g[b, i, 0] + m[b, 1, c] * g[b, i, 1] + m[b, 2, c] * g[b, i, 2] + m[b, 3, c] * g[b, i, 3]
 
+    @njit(cache=True, parallel=True, nogil=True)
+    def _screen_fwd_kernel(pos, one, half, half_h, half_w, x, y, z, iw, xm, all_w1):  # pragma: no cover - compiled
+        # constants in the input's precision: the same roundings as the torch expression
+        for b in prange(pos.shape[0]):
+            for i in range(pos.shape[1]):
+                pw = pos[b, i, 3]
+                q = one / pw
+                xx = (pos[b, i, 0] * q + one) * half_w - half
+                yy = (one - pos[b, i, 1] * q) * half_h - half
+                x[b, i], y[b, i], z[b, i], iw[b, i] = xx, yy, pos[b, i, 2] * q, q
+                ok = pw > 1e-8 and pos[b, i, 2] >= -pw and pos[b, i, 2] <= pw and math.isfinite(xx) and math.isfinite(yy)
+                xm[b, i] = xx if ok else np.nan
+                if pw != 1.0:
+                    all_w1[0] = False
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _screen_bwd_kernel(pos, h, w, gx, gy, gz, gq, out):  # pragma: no cover - compiled
+        for b in prange(pos.shape[0]):
+            for i in range(pos.shape[1]):
+                q = 1.0 / pos[b, i, 3]
+                ax, ay, az = gx[b, i] * (0.5 * w) * q, -gy[b, i] * (0.5 * h) * q, gz[b, i] * q
+                out[b, i, 0] = ax
+                out[b, i, 1] = ay
+                out[b, i, 2] = az
+                out[b, i, 3] = -(ax * pos[b, i, 0] + ay * pos[b, i, 1] + az * pos[b, i, 2]) * q - gq[b, i] * q * q
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _covered_full_kernel(zbuf, faces, nb, h, w, nv, like, depth_scale):  # pragma: no cover - compiled
+        counts = np.zeros(nb * h + 1, np.int64)
+        for br in prange(nb * h):
+            n = 0
+            for i in range(br * w, br * w + w):
+                if zbuf[i] < _KEY_OUT:
+                    n += 1
+            counts[br + 1] = n
+        for k in range(nb * h):
+            counts[k + 1] += counts[k]
+        n = counts[nb * h]
+        pix = np.empty(n, np.int64)
+        face = np.empty(n, np.int64)
+        view = np.empty(n, np.int64)
+        vid = np.empty((3, n), np.int64)
+        gvid = np.empty((3, n), np.int64)
+        px = np.empty(n, like.dtype)
+        py = np.empty(n, like.dtype)
+        zndc = np.empty(n, like.dtype)
+        ids = np.empty(zbuf.shape[0], np.int32)
+        for br in prange(nb * h):
+            k = counts[br]
+            b, r = br // h, br % h
+            for c in range(w):
+                i = br * w + c
+                key = zbuf[i]
+                if key < _KEY_OUT:
+                    f = key & 0xFFFFFFFF
+                    pix[k], face[k], view[k] = i, f, b
+                    for j in range(3):
+                        vid[j, k] = faces[f, j]
+                        gvid[j, k] = faces[f, j] + b * nv
+                    px[k], py[k] = c, r
+                    zndc[k] = (key >> 32) * (1.0 / depth_scale) - 1.0
+                    ids[i] = f + 1
+                    k += 1
+                else:
+                    ids[i] = 0
+        return pix, face, view, vid, gvid, px, py, zndc, ids
+
 def crossings(x, y, z, topology, backfacing, ids, zbuf, nb: int, nv: int, h: int, w: int, centre_eps: float,
               depth_tol: float):
     """The antialiasing pass's (pixel pair, silhouette edge) crossings, as ``aa._crossings`` returns them.
@@ -494,6 +561,37 @@ def l1_sums_backward(diff: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     grad = np.empty((b, h, w, 4), out.dtype)
     _l1_sums_bwd_kernel(diff.numpy(), _np(g.to(torch.float64)), out, grad)
     return torch.from_numpy(grad)
+
+
+def screen_forward(pos: torch.Tensor, h: int, w: int):
+    """Pixel x, y, z_ndc, 1/w (B, V) of clip positions (B, V, 4) (as ``raster.screen_coords``), plus x with
+    NaN where the vertex is clipped (outside -w <= z <= w, w <= 0, not finite) and whether every w is 1."""
+    p = _np(pos)
+    shape = p.shape[:2]
+    x, y, z, iw, xm = (np.empty(shape, p.dtype) for _ in range(5))
+    flag = np.ones(1, np.bool_)
+    t = p.dtype.type
+    _screen_fwd_kernel(p, t(1.0), t(0.5), t(0.5 * h), t(0.5 * w), x, y, z, iw, xm, flag)
+    return tuple(torch.from_numpy(a) for a in (x, y, z, iw, xm)) + (bool(flag[0]),)
+
+
+def screen_backward(pos: torch.Tensor, h: int, w: int, gx, gy, gz, gq) -> torch.Tensor:
+    """Gradient (B, V, 4) of the clip positions from those of x, y, z_ndc, 1/w (None = 0)."""
+    p = _np(pos)
+    zero = np.zeros(p.shape[:2], p.dtype)
+    g = [zero if t is None else _np(t.to(pos.dtype)) for t in (gx, gy, gz, gq)]
+    out = np.empty(p.shape, p.dtype)
+    _screen_bwd_kernel(p, int(h), int(w), g[0], g[1], g[2], g[3], out)
+    return torch.from_numpy(out)
+
+
+def covered_full(zbuf: torch.Tensor, faces: torch.Tensor, nb: int, h: int, w: int, nv: int, dtype: torch.dtype,
+                 depth_scale: float):
+    """:func:`covered` plus what the rasteriser derives from it: (pix, face, view, vid (3, P), gvid (3, P) = vid +
+    view·V, px, py (pixel centres, ``dtype``), zndc (``dtype``), ids)."""
+    like = np.empty(0, torch.empty(0, dtype=dtype).numpy().dtype)
+    out = _covered_full_kernel(_np(zbuf), _np(faces), int(nb), int(h), int(w), int(nv), like, float(depth_scale))
+    return tuple(torch.from_numpy(a) for a in out)
 
 
 def transform_forward(verts: torch.Tensor, m: torch.Tensor) -> torch.Tensor:

@@ -68,6 +68,7 @@ class RastCache:
     zndc: torch.Tensor  # (P,) z_ndc of the covered pixels (no gradient)
     screen_bary: Optional[torch.Tensor] = None  # (3, P) screen-space barycentrics (= bary for orthographic)
     zbuf: Optional[torch.Tensor] = None  # (B*H*W,) int64 z-buffer keys (depth << 32 | face), >= 2**62 = background
+    screen: Optional[tuple] = None  # (pos_clip, x, y, z, 1/w): the screen coordinates computed from that tensor
 
 
 def get_cache(rast: torch.Tensor, faces: torch.Tensor | None = None) -> Optional[RastCache]:
@@ -173,25 +174,22 @@ def rasterize_compact(pos_clip: torch.Tensor, faces: torch.Tensor, resolution: i
     faces = check_faces(faces, nv, pos.device)
     dev = pos.device
 
+    if dev.type == "cpu" and cpu_kernels.enabled():
+        return _rasterize_compact_compiled(pos, faces, h, w, cull_backfaces)
     with torch.no_grad():
         p = pos.detach().float()
         x, y, z, _ = screen_coords(p, h, w)
         ok_v = (p[..., 3] > 1e-8) & (p[..., 2] >= -p[..., 3]) & (p[..., 2] <= p[..., 3])
         x = torch.where(ok_v & torch.isfinite(x) & torch.isfinite(y), x, torch.nan)  # a NaN corner makes its faces' boxes empty
-        if dev.type == "cpu" and cpu_kernels.enabled():
-            zbuf, backfacing = cpu_kernels.zbuffer(x, y, z, faces, h, w, cull_backfaces)
-            pix, face, view, prow, pcol, ids = cpu_kernels.covered(zbuf, h, w)
-            key = zbuf.index_select(0, pix)
-        else:
-            zbuf, backfacing = _zbuffer(x, y, z, faces, h, w, cull_backfaces)
-            covered = zbuf < _KEY_OUT
-            bij = covered.view(b, h, w).nonzero()  # (P, 3): view, row, column (no integer division)
-            view, prow, pcol = bij.unbind(1)
-            pix = (view * h + prow) * w + pcol
-            key = zbuf.index_select(0, pix)
-            face = key & _LOW_MASK
-            ids = torch.zeros(b * h * w, dtype=torch.int32, device=dev)
-            ids.index_copy_(0, pix, (face + 1).to(torch.int32))
+        zbuf, backfacing = _zbuffer(x, y, z, faces, h, w, cull_backfaces)
+        covered = zbuf < _KEY_OUT
+        bij = covered.view(b, h, w).nonzero()  # (P, 3): view, row, column (no integer division)
+        view, prow, pcol = bij.unbind(1)
+        pix = (view * h + prow) * w + pcol
+        key = zbuf.index_select(0, pix)
+        face = key & _LOW_MASK
+        ids = torch.zeros(b * h * w, dtype=torch.int32, device=dev)
+        ids.index_copy_(0, pix, (face + 1).to(torch.int32))
         zndc = (key >> 32).to(pos.dtype) * (1.0 / _DEPTH_SCALE) - 1.0
         vid = faces.index_select(0, face).t().contiguous()  # (3, P) corners of each pixel's face (row gather: fast)
         gvid = vid + view * nv
@@ -205,6 +203,50 @@ def rasterize_compact(pos_clip: torch.Tensor, faces: torch.Tensor, resolution: i
         bary = lw / lw.sum(0, keepdim=True)
     return RastCache(shape=(b, h, w), num_vertices=nv, faces=faces, pix=pix, face=face, view=view, vid=vid,
                      bary=bary, ids=ids, backfacing=backfacing, zndc=zndc, screen_bary=lam, zbuf=zbuf)
+
+
+def _rasterize_compact_compiled(pos: torch.Tensor, faces: torch.Tensor, h: int, w: int, cull: bool) -> RastCache:
+    """:func:`rasterize_compact` on CPU with the compiled kernels: the same passes, fused."""
+    b, nv = pos.shape[0], pos.shape[1]
+    x, y, z, inv_w, xm, ortho = _CompiledScreen.apply(pos, h, w)
+    with torch.no_grad():
+        zbuf, backfacing = cpu_kernels.zbuffer(xm, y.detach(), z.detach(), faces, h, w, cull)
+        pix, face, view, vid, gvid, px, py, zndc, ids = cpu_kernels.covered_full(zbuf, faces, b, h, w, nv, pos.dtype,
+                                                                                 _DEPTH_SCALE)
+    lam = ScreenBarycentrics.apply(x.reshape(-1), y.reshape(-1), gvid, px, py, view, b)
+    bary = lam
+    if not ortho:  # perspective-correct: lambda_k / w_k, renormalised
+        q = inv_w.reshape(-1).index_select(0, gvid.reshape(-1)).view(3, -1)
+        lw = lam * q
+        bary = lw / lw.sum(0, keepdim=True)
+    return RastCache(shape=(b, h, w), num_vertices=nv, faces=faces, pix=pix, face=face, view=view, vid=vid,
+                     bary=bary, ids=ids, backfacing=backfacing, zndc=zndc, screen_bary=lam, zbuf=zbuf,
+                     screen=(pos, x, y, z, inv_w))
+
+
+class _CompiledScreen(torch.autograd.Function):
+    """:func:`screen_coords` on CPU, compiled; also the clip-masked x (NaN, no gradient) and whether w == 1 everywhere."""
+
+    @staticmethod
+    def forward(ctx, pos, h, w):
+        x, y, z, iw, xm, ortho = cpu_kernels.screen_forward(pos.detach(), h, w)
+        ctx.save_for_backward(pos)
+        ctx.hw = (h, w)
+        ctx.mark_non_differentiable(xm)
+        return x, y, z, iw, xm, ortho
+
+    @staticmethod
+    def backward(ctx, gx, gy, gz, gq, _gxm, _go):
+        (pos,) = ctx.saved_tensors
+        return cpu_kernels.screen_backward(pos.detach(), *ctx.hw, gx, gy, gz, gq), None, None
+
+
+def cached_screen_coords(cache: "RastCache", pos: torch.Tensor, h: int, w: int):
+    """:func:`screen_coords` of ``pos``, reused from the rasteriser when it rasterised this very tensor."""
+    s = cache.screen
+    if s is not None and s[0] is pos and cache.shape[1:] == (h, w):
+        return s[1:]
+    return screen_coords(pos, h, w)
 
 
 class ScreenBarycentrics(torch.autograd.Function):
