@@ -160,3 +160,14 @@ def test_stage3_loss_matches_the_torch_path_and_finite_differences(monkeypatch):
     assert torch.allclose(ga, gb, atol=1e-12)
     small = pred[:2, 2:11, 3:14].clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x: _L1Sums.apply(x, target[:2, 2:11, 3:14]), (small,))
+
+
+@pytest.mark.parametrize("kind", ["bumpy", "two", "open"])
+def test_remesh_edge_topology_matches_the_torch_path(kind, monkeypatch):
+    from meshrefine_core.remesh.topology import build_topology
+
+    _, f = _scene(kind)
+    f = torch.cat([f, f[:5, [0, 2, 1]]])  # a few duplicated (non-manifold) edges as well
+    a, b = _both(lambda: build_topology(f, int(f.max()) + 1), monkeypatch)
+    for name in ("edges", "keys", "face_edges", "edge_faces", "edge_opposite", "edge_count", "edge_halfedges"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name

@@ -526,6 +526,37 @@ if numba is not None:
                     ids[i] = 0
         return pix, face, view, vid, gvid, px, py, zndc, ids
 
+    @njit(cache=True, nogil=True)
+    def _edge_topology_kernel(sk, order, faces, nv):  # pragma: no cover - compiled
+        n = sk.shape[0]
+        ne = 0
+        for p in range(n):
+            if p == 0 or sk[p] != sk[p - 1]:
+                ne += 1
+        keys = np.empty(ne, np.int64)
+        edges = np.empty((ne, 2), np.int64)
+        counts = np.zeros(ne, np.int64)
+        hes = np.full((ne, 2), -1, np.int64)
+        efaces = np.full((ne, 2), -1, np.int64)
+        eopp = np.full((ne, 2), -1, np.int64)
+        inv = np.empty(n, np.int64)
+        e = -1
+        for p in range(n):
+            if p == 0 or sk[p] != sk[p - 1]:
+                e += 1
+                keys[e] = sk[p]
+                edges[e, 0], edges[e, 1] = sk[p] // nv, sk[p] % nv
+            he = order[p]
+            inv[he] = e
+            c = counts[e]
+            if c < 2:  # the first two half-edges of the edge (in half-edge order: the sort is stable)
+                f, k = he // 3, he % 3
+                hes[e, c] = he
+                efaces[e, c] = f
+                eopp[e, c] = faces[f, (k + 2) % 3]
+            counts[e] = c + 1
+        return keys, edges, counts, hes, efaces, eopp, inv
+
 def crossings(x, y, z, topology, backfacing, ids, zbuf, nb: int, nv: int, h: int, w: int, centre_eps: float,
               depth_tol: float):
     """The antialiasing pass's (pixel pair, silhouette edge) crossings, as ``aa._crossings`` returns them.
@@ -591,6 +622,13 @@ def covered_full(zbuf: torch.Tensor, faces: torch.Tensor, nb: int, h: int, w: in
     view·V, px, py (pixel centres, ``dtype``), zndc (``dtype``), ids)."""
     like = np.empty(0, torch.empty(0, dtype=dtype).numpy().dtype)
     out = _covered_full_kernel(_np(zbuf), _np(faces), int(nb), int(h), int(w), int(nv), like, float(depth_scale))
+    return tuple(torch.from_numpy(a) for a in out)
+
+
+def edge_topology(sorted_keys: torch.Tensor, order: torch.Tensor, faces: torch.Tensor, nv: int):
+    """The remesher's edge topology from its half-edge keys sorted stably (``order`` = the argsort):
+    (keys, edges (E, 2), counts, half-edges (E, 2), faces (E, 2), opposite vertices (E, 2), edge of each half-edge)."""
+    out = _edge_topology_kernel(_np(sorted_keys), _np(order), _np(faces), int(max(nv, 1)))
     return tuple(torch.from_numpy(a) for a in out)
 
 
