@@ -18,6 +18,7 @@ square frame in world units, as Blender's ``Camera.ortho_scale``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -86,6 +87,12 @@ def perspective_projection(fov_y: float, aspect: float = 1.0, near: float = 0.05
     return p
 
 
+@functools.lru_cache(maxsize=256)
+def _view_matrices(az: float, distance: float, scale: float, near: float, far: float) -> tuple[np.ndarray, np.ndarray]:
+    """A view's (world→camera, projection), memoised: renderers ask for the rig's matrices every step."""
+    return look_at_origin(az, 0.0, distance), ortho_projection(scale, near, far)
+
+
 @dataclass(frozen=True)
 class View:
     """One camera of the rig."""
@@ -140,12 +147,8 @@ class CameraRig:
             except ValueError:
                 raise KeyError(f"unknown view {name!r}; views are {VIEW_NAMES} or 'start'") from None
         az = self.start_azimuth + math.radians(offset)
-        return View(
-            name=name,
-            azimuth=az,
-            world_to_camera=look_at_origin(az, 0.0, self.distance),
-            projection=ortho_projection(self.ortho_scale, self.near, self.far),
-        )
+        w2c, proj = _view_matrices(az, float(self.distance), float(self.ortho_scale), float(self.near), float(self.far))
+        return View(name=name, azimuth=az, world_to_camera=w2c.copy(), projection=proj.copy())
 
     @property
     def start(self) -> View:

@@ -1,4 +1,4 @@
-"""Differentiable rasterisation in plain PyTorch (CPU here; the same code runs on CUDA/MPS), after nvdiffrast.
+"""Differentiable rasterisation in PyTorch, after nvdiffrast (the same code on CPU, CUDA, MPS; compiled kernels on CPU).
 
 Conventions (docs/conventions.md): OpenGL clip space; images (B, H, W, C) with row 0 at the TOP;
 pixel (i, j)'s centre is at x_ndc = (2j + 1)/W - 1, y_ndc = 1 - (2i + 1)/H. Front faces are
@@ -47,6 +47,13 @@ faces, res) -> RastCache`` (covered pixels only), ``interpolate_compact(attr, ca
 ``to_image(vals, cache) -> (B,H,W,C)``, ``antialias_compact([img, ...], cache, pos, faces, topology)``.
 ``rast`` from ``rasterize`` carries the same cache privately; treat ``rast`` as read-only (a
 modified copy still works, via a slower path).
+
+On CPU the gradient-free passes (z-buffer, covered pixels, silhouette crossings) and the
+per-pixel differentiable ones (screen coordinates, barycentrics, interpolation, normals, the
+clip transform) run as compiled numba kernels (``cpu_kernels``) with hand-written backward
+passes; they compute what the torch code beside them computes (tests/test_cpu_kernels.py; every
+render test runs on both paths). ``MESHREFINE_KERNELS=torch`` forces the torch code, which is
+also what CUDA and MPS tensors take.
 
 Speed: ``bench/bench_render.py`` (``meshrefine_core.render.benchmark.bench_render``).
 """

@@ -2,7 +2,8 @@
 
 One iteration = render normals (start-view frame) + antialiased mask of ``views`` 256² views of
 an icosphere with about ``faces`` faces, an L1 loss against fixed targets, and its backward to
-the vertex positions. Timings are the best (and median) of ``repeats`` runs after warm-up; on a
+the vertex positions; the render alone is timed too (its outputs' backward from the loss's
+gradients, held fixed). Timings are the best (and median) of ``repeats`` runs after warm-up; on a
 shared machine the best is the figure to compare.
 """
 
@@ -56,6 +57,25 @@ def bench_render(faces: int = 20000, resolution: int = 256, views: int = 6, repe
         out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
         return (out["normals"] - tn).abs().mean() + (out["mask"] - tm).abs().mean()
 
+    # the render alone: outputs' backward from the loss's own (fixed) upstream gradients
+    v = v0.clone().requires_grad_(True)
+    out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
+    g_n, g_m = torch.autograd.grad((out["normals"] - tn).abs().mean() + (out["mask"] - tm).abs().mean(),
+                                   [out["normals"], out["mask"]])
+    rfwd, rbwd = [], []
+    for i in range(repeats + 3):
+        v = v0.clone().requires_grad_(True)
+        _sync(dev)
+        t0 = time.perf_counter()
+        out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
+        _sync(dev)
+        t1 = time.perf_counter()
+        torch.autograd.backward([out["normals"], out["mask"]], [g_n, g_m])
+        _sync(dev)
+        t2 = time.perf_counter()
+        if i >= 3:
+            rfwd.append((t1 - t0) * 1e3)
+            rbwd.append((t2 - t1) * 1e3)
     fwd, bwd = [], []
     for i in range(repeats + 3):
         v = v0.clone().requires_grad_(True)
@@ -78,10 +98,17 @@ def bench_render(faces: int = 20000, resolution: int = 256, views: int = 6, repe
         "forward_ms_median": statistics.median(fwd), "backward_ms_median": statistics.median(bwd),
         "total_ms_median": statistics.median(tot),
         "covered_pixels": int((target["ids"] > 0).sum()),
+        "render_forward_ms_best": min(rfwd), "render_backward_ms_best": min(rbwd),
+        "render_total_ms_best": min(a + b for a, b in zip(rfwd, rbwd)),
+        "render_total_ms_median": statistics.median([a + b for a, b in zip(rfwd, rbwd)]),
     }
     if verbose:
         print(f"bench render: {res['faces']} faces, {views} views of {resolution}², {res['device']}, "
               f"{res['threads']} threads, {'back faces culled' if cull_backfaces else 'both sides'}, best/median of {repeats}")
+        print(f"  render alone (outputs' backward from fixed gradients): forward {res['render_forward_ms_best']:.2f}, "
+              f"backward {res['render_backward_ms_best']:.2f}, total {res['render_total_ms_best']:.2f} / "
+              f"{res['render_total_ms_median']:.2f} ms (best / median)")
+        print("  with a full-image L1 loss (best / median):")
         print(f"  forward  {res['forward_ms_best']:7.2f} / {res['forward_ms_median']:7.2f} ms")
         print(f"  backward {res['backward_ms_best']:7.2f} / {res['backward_ms_median']:7.2f} ms")
         print(f"  total    {res['total_ms_best']:7.2f} / {res['total_ms_median']:7.2f} ms")

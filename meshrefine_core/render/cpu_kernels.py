@@ -158,7 +158,7 @@ if numba is not None:
             lam[0, p], lam[1, p], lam[2, p] = a0 * inv, a1 * inv, a2 * inv
 
     @njit(cache=True, parallel=True, nogil=True)
-    def _bary_bwd_kernel(x, y, vid, px, py, lam, g, starts, dx, dy):  # pragma: no cover - compiled
+    def _bary_bwd_kernel(x, y, vid, px, py, lam, g, starts, dxy):  # pragma: no cover - compiled
         # pixels are sorted by view and each view's corners are its own rows of x, y: views never
         # write the same row, so the scatter runs in parallel over views without races
         for b in prange(starts.shape[0] - 1):
@@ -173,12 +173,13 @@ if numba is not None:
                 g0, g1, g2 = g[0, p], g[1, p], g[2, p]
                 gx = (g0 * (y1 - y2) + g1 * (y2 - y0) + g2 * (y0 - y1)) * inv
                 gy = (g0 * (x2 - x1) + g1 * (x0 - x2) + g2 * (x1 - x0)) * inv
-                dx[i0] -= lam[0, p] * gx
-                dy[i0] -= lam[0, p] * gy
-                dx[i1] -= lam[1, p] * gx
-                dy[i1] -= lam[1, p] * gy
-                dx[i2] -= lam[2, p] * gx
-                dy[i2] -= lam[2, p] * gy
+                l0, l1, l2 = lam[0, p], lam[1, p], lam[2, p]
+                dxy[i0, 0] -= l0 * gx
+                dxy[i0, 1] -= l0 * gy
+                dxy[i1, 0] -= l1 * gx
+                dxy[i1, 1] -= l1 * gy
+                dxy[i2, 0] -= l2 * gx
+                dxy[i2, 1] -= l2 * gy
 
     @njit(cache=True, parallel=True, nogil=True)
     def _interp_fwd_kernel(table, idx, bary, out):  # pragma: no cover - compiled
@@ -190,14 +191,27 @@ if numba is not None:
                 out[c, p] = b0 * table[c, i0] + b1 * table[c, i1] + b2 * table[c, i2]
 
     @njit(cache=True, parallel=True, nogil=True)
-    def _interp_bwd_table_kernel(grad, idx, bary, d_table):  # pragma: no cover - compiled
-        # parallel over channels: each writes its own row of d_table
-        for c in prange(grad.shape[0]):
-            for p in range(idx.shape[1]):
-                gp = grad[c, p]
-                d_table[c, idx[0, p]] += bary[0, p] * gp
-                d_table[c, idx[1, p]] += bary[1, p] * gp
-                d_table[c, idx[2, p]] += bary[2, p] * gp
+    def _interp_bwd_table_kernel(grad, idx, bary, d_table, nchunks):  # pragma: no cover - compiled
+        # pixel chunks in parallel, each into its own partial table (views share the table), then summed
+        nc, n, npix = grad.shape[0], d_table.shape[1], idx.shape[1]
+        part = np.zeros((nchunks, n, nc), d_table.dtype)
+        step = (npix + nchunks - 1) // nchunks
+        for t in prange(nchunks):
+            acc = part[t]
+            for p in range(t * step, min(npix, (t + 1) * step)):
+                i0, i1, i2 = idx[0, p], idx[1, p], idx[2, p]
+                b0, b1, b2 = bary[0, p], bary[1, p], bary[2, p]
+                for c in range(nc):
+                    gp = grad[c, p]
+                    acc[i0, c] += b0 * gp
+                    acc[i1, c] += b1 * gp
+                    acc[i2, c] += b2 * gp
+        for i in prange(n):
+            for c in range(nc):
+                s = 0.0
+                for t in range(nchunks):
+                    s += part[t, i, c]
+                d_table[c, i] = s
 
     @njit(cache=True, parallel=True, nogil=True)
     def _interp_bwd_bary_kernel(table, idx, grad, d_bary):  # pragma: no cover - compiled
@@ -557,6 +571,18 @@ if numba is not None:
             counts[e] = c + 1
         return keys, edges, counts, hes, efaces, eopp, inv
 
+    @njit(cache=True, parallel=True, nogil=True)
+    def _scatter_rows_kernel(vals, pix, out):  # pragma: no cover - compiled
+        for p in prange(pix.shape[0]):  # covered pixels are distinct: no races
+            for c in range(vals.shape[0]):
+                out[pix[p], c] = vals[c, p]
+
+    @njit(cache=True, parallel=True, nogil=True)
+    def _gather_rows_kernel(img, pix, out):  # pragma: no cover - compiled
+        for p in prange(pix.shape[0]):
+            for c in range(img.shape[1]):
+                out[c, p] = img[pix[p], c]
+
 def crossings(x, y, z, topology, backfacing, ids, zbuf, nb: int, nv: int, h: int, w: int, centre_eps: float,
               depth_tol: float):
     """The antialiasing pass's (pixel pair, silhouette edge) crossings, as ``aa._crossings`` returns them.
@@ -632,6 +658,21 @@ def edge_topology(sorted_keys: torch.Tensor, order: torch.Tensor, faces: torch.T
     return tuple(torch.from_numpy(a) for a in out)
 
 
+def to_image_forward(vals: torch.Tensor, pix: torch.Tensor, n: int, background: float) -> torch.Tensor:
+    """(n, C) image rows: ``vals`` (C, P) at rows ``pix`` (P,) (distinct), ``background`` elsewhere."""
+    out = torch.full((n, vals.shape[0]), float(background), dtype=vals.dtype)
+    _scatter_rows_kernel(_np(vals), _np(pix), out.numpy())
+    return out
+
+
+def to_image_backward(g: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """(C, P) gradient of the values from that of the (n, C) image."""
+    g = _np(g)
+    out = torch.empty(g.shape[1], pix.shape[0], dtype=torch.from_numpy(g[:0]).dtype)
+    _gather_rows_kernel(g, _np(pix), out.numpy())
+    return out
+
+
 def transform_forward(verts: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """(B, V, 4) clip positions of ``verts`` (V, 3) under the (B, 4, 4) matrices ``m``."""
     out = torch.empty(m.shape[0], verts.shape[0], 4, dtype=verts.dtype)
@@ -679,11 +720,10 @@ def screen_bary_forward(x, y, vid, px, py) -> torch.Tensor:
 def screen_bary_backward(x, y, vid, px, py, lam, g, view, num_views: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients (N,), (N,) of x, y from the barycentrics' gradient ``g`` (3, P); pixels sorted by ``view``."""
     starts = torch.searchsorted(view.contiguous(), torch.arange(num_views + 1, dtype=view.dtype))
-    dx = torch.zeros(x.shape[0], dtype=g.dtype)
-    dy = torch.zeros(x.shape[0], dtype=g.dtype)
+    dxy = torch.zeros(x.shape[0], 2, dtype=x.dtype)  # interleaved: one cache line per corner
     _bary_bwd_kernel(_np(x), _np(y), _np(vid), _np(px.to(x.dtype)), _np(py.to(x.dtype)), _np(lam), _np(g.to(x.dtype)),
-                     _np(starts), dx.numpy(), dy.numpy())
-    return dx, dy
+                     _np(starts), dxy.numpy())
+    return dxy[:, 0].to(g.dtype), dxy[:, 1].to(g.dtype)
 
 
 def interp_forward(table: torch.Tensor, idx: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
@@ -699,7 +739,7 @@ def interp_backward(table, idx, bary, grad, need_table: bool, need_bary: bool):
     d_table = d_bary = None
     if need_table:
         d_table = torch.zeros(table.shape, dtype=table.dtype)
-        _interp_bwd_table_kernel(grad, _np(idx), _np(bary.to(table.dtype)), d_table.numpy())
+        _interp_bwd_table_kernel(grad, _np(idx), _np(bary.to(table.dtype)), d_table.numpy(), int(numba.get_num_threads()))
     if need_bary:
         d_bary = torch.empty(3, idx.shape[1], dtype=table.dtype)
         _interp_bwd_bary_kernel(_np(table), _np(idx), grad, d_bary.numpy())

@@ -92,10 +92,26 @@ class BarycentricInterp(torch.autograd.Function):
 def to_image(vals, cache: RastCache, background: float = 0.0) -> torch.Tensor:
     """Values at the covered pixels, (C, P) or a list of C (P,) rows -> (B, H, W, C) image, ``background`` elsewhere."""
     b, h, w = cache.shape
+    if isinstance(vals, torch.Tensor) and vals.device.type == "cpu" and cpu_kernels.enabled():
+        return _ToImage.apply(vals, cache.pix, b * h * w, float(background)).view(b, h, w, vals.shape[0])
     rows = list(vals.unbind(0)) if isinstance(vals, torch.Tensor) else list(vals)
     src = torch.stack(rows, 1)  # (P, C) contiguous
     out = torch.full((b * h * w, len(rows)), float(background), dtype=src.dtype, device=src.device)
     return out.index_copy(0, cache.pix, src).view(b, h, w, len(rows))
+
+
+class _ToImage(torch.autograd.Function):
+    """Compiled :func:`to_image` (CPU): one scatter forward, one gather backward."""
+
+    @staticmethod
+    def forward(ctx, vals, pix, n, background):
+        ctx.save_for_backward(pix)
+        return cpu_kernels.to_image_forward(vals.detach(), pix, n, background)
+
+    @staticmethod
+    def backward(ctx, g):
+        (pix,) = ctx.saved_tensors
+        return cpu_kernels.to_image_backward(g, pix), None, None, None
 
 
 def interpolate(attr: torch.Tensor, rast: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
