@@ -212,6 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("meshes", nargs="*", help="meshes (default ../shared/meshes/*.obj)")
     br.add_argument("--iters", type=int, default=2000)
     br.add_argument("--coarse", default="decimate", choices=["decimate", "hull"])
+    br.add_argument("--perturb", action="store_true",
+                    help="targets made inconsistent: each view's normals rotated 5-10 degrees, 10%% noise pixels")
     br.add_argument("--json", default=None, help="write results as JSON here")
     br.set_defaults(func=_lazy("meshrefine_core.bench_cli", "cli_bench_refine"))
     bt = bsub.add_parser("render", parents=[common], help="rasteriser speed")
