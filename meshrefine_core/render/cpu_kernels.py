@@ -112,39 +112,6 @@ if numba is not None:
                         l2 += ex2
 
     @njit(cache=True, parallel=True, nogil=True)
-    def _covered_kernel(zbuf, nb, h, w):  # pragma: no cover - compiled
-        counts = np.zeros(nb * h + 1, np.int64)  # covered pixels per image row, then their offsets
-        for br in prange(nb * h):
-            n = 0
-            for i in range(br * w, br * w + w):
-                if zbuf[i] < _KEY_OUT:
-                    n += 1
-            counts[br + 1] = n
-        for k in range(nb * h):
-            counts[k + 1] += counts[k]
-        n = counts[nb * h]
-        pix = np.empty(n, np.int64)
-        face = np.empty(n, np.int64)
-        view = np.empty(n, np.int64)
-        prow = np.empty(n, np.int64)
-        pcol = np.empty(n, np.int64)
-        ids = np.empty(zbuf.shape[0], np.int32)
-        for br in prange(nb * h):
-            k = counts[br]
-            b, r = br // h, br % h
-            for c in range(w):
-                i = br * w + c
-                key = zbuf[i]
-                if key < _KEY_OUT:
-                    f = key & 0xFFFFFFFF
-                    pix[k], face[k], view[k], prow[k], pcol[k] = i, f, b, r, c
-                    ids[i] = f + 1
-                    k += 1
-                else:
-                    ids[i] = 0
-        return pix, face, view, prow, pcol, ids
-
-    @njit(cache=True, parallel=True, nogil=True)
     def _bary_fwd_kernel(x, y, vid, px, py, lam):  # pragma: no cover - compiled
         for p in prange(vid.shape[1]):
             i0, i1, i2 = vid[0, p], vid[1, p], vid[2, p]
@@ -644,8 +611,9 @@ def screen_backward(pos: torch.Tensor, h: int, w: int, gx, gy, gz, gq) -> torch.
 
 def covered_full(zbuf: torch.Tensor, faces: torch.Tensor, nb: int, h: int, w: int, nv: int, dtype: torch.dtype,
                  depth_scale: float):
-    """:func:`covered` plus what the rasteriser derives from it: (pix, face, view, vid (3, P), gvid (3, P) = vid +
-    view·V, px, py (pixel centres, ``dtype``), zndc (``dtype``), ids)."""
+    """The covered pixels of a z-buffer, in pixel order, and what the rasteriser derives from them:
+    (pix, face, view, vid (3, P), gvid (3, P) = vid + view·V, px, py (pixel centres, ``dtype``),
+    zndc (``dtype``), ids (B*H*W,) int32 face id + 1)."""
     like = np.empty(0, torch.empty(0, dtype=dtype).numpy().dtype)
     out = _covered_full_kernel(_np(zbuf), _np(faces), int(nb), int(h), int(w), int(nv), like, float(depth_scale))
     return tuple(torch.from_numpy(a) for a in out)
@@ -758,12 +726,6 @@ def zbuffer(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, faces: torch.Tens
     back = np.zeros((b, faces.shape[0]), dtype=np.bool_)
     _zbuffer_kernel(_np(x), _np(y), _np(z), _np(faces), int(h), int(w), bool(cull), zbuf, back)
     return torch.from_numpy(zbuf), torch.from_numpy(back)
-
-
-def covered(zbuf: torch.Tensor, h: int, w: int):
-    """The covered pixels of a z-buffer, in pixel order: (pix, face, view, row, col) int64 (P,), ids int32 (B*H*W,)."""
-    nb = zbuf.shape[0] // (h * w)
-    return tuple(torch.from_numpy(a) for a in _covered_kernel(_np(zbuf), nb, int(h), int(w)))
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
