@@ -1,14 +1,19 @@
-"""Compiled CPU kernels (numba) for the rasteriser's gradient-free passes.
+"""Compiled CPU kernels (numba) for the render package's per-pixel passes, and stage 3's loss.
 
-The differentiable parts of the render package stay plain torch (autograd, and the same code on
-CUDA/MPS). What needs no gradient and is a per-pixel loop — the z-buffer and the list of covered
-pixels — is a few lines of scalar code that eager torch can only express as many full-size
-gathers and scatters; on CPU these kernels do it in one pass each, parallel over views.
-They compute what the torch path computes (same key layout, same tie rule, same inside test),
-so either path can serve the other's tests; ``MESHREFINE_KERNELS=torch`` turns them off.
+Eager torch on CPU spends most of a render in dispatch and in full-size gathers and scatters; a
+per-pixel loop is a few lines of scalar code. Here are, for CPU tensors:
 
-numba compiles each kernel once per machine (cached on disk); where numba is missing or fails
-to compile, :func:`enabled` is False and the torch path is used.
+- gradient-free: the z-buffer (same key layout, tie rule and inside test as ``raster._zbuffer``),
+  the covered-pixel pass, the antialiasing pass's silhouette-edge scan (as ``aa._crossings``),
+  the remesher's edge topology after its sort;
+- differentiable, each forward with its hand-written backward (wrapped in autograd Functions
+  next to the torch code they replace): clip transform, screen coordinates, screen barycentrics,
+  attribute interpolation, ``to_image``, unit vertex and face normals, the L1 + Sobel loss.
+
+The torch code stays the reference and what CUDA/MPS tensors use; tests/test_cpu_kernels.py
+holds the two paths to each other. ``MESHREFINE_KERNELS=torch`` turns the kernels off. numba
+compiles each kernel once per machine (cached on disk); where numba is missing or cannot
+compile, :func:`enabled` is False and the torch code runs.
 """
 
 from __future__ import annotations
