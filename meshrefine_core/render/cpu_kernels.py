@@ -362,6 +362,13 @@ if numba is not None:
                 for c in range(4):
                     d[c, i, j] = pred[b, i, j, c] - target[b, i, j, c]
 
+    @njit(inline="always")
+    def _sobel_at(up, mid, dn, j):  # pragma: no cover - compiled
+        """Unnormalised Sobel (x, y) at column j of the middle of three rows (as ``losses.sobel``)."""
+        gx = (up[j + 1] - up[j - 1]) + 2.0 * (mid[j + 1] - mid[j - 1]) + (dn[j + 1] - dn[j - 1])
+        gy = (dn[j - 1] - up[j - 1]) + 2.0 * (dn[j] - up[j]) + (dn[j + 1] - up[j + 1])
+        return gx, gy
+
     @njit(cache=True, parallel=True, nogil=True, fastmath=True)
     def _l1_sums_kernel(pred, target, sums, diff):  # pragma: no cover - compiled
         nb, h, w = pred.shape[0], pred.shape[1], pred.shape[2]
@@ -383,8 +390,7 @@ if numba is not None:
                     up, mid, dn = d[c, i - 1], d[c, i], d[c, i + 1]
                     acc = 0.0
                     for j in range(1, w - 1):
-                        gx = (up[j + 1] - up[j - 1]) + 2.0 * (mid[j + 1] - mid[j - 1]) + (dn[j + 1] - dn[j - 1])
-                        gy = (dn[j - 1] - up[j - 1]) + 2.0 * (dn[j] - up[j]) + (dn[j + 1] - up[j + 1])
+                        gx, gy = _sobel_at(up, mid, dn, j)
                         acc += abs(gx) + abs(gy)
                     sg += acc
             sums[b, 0], sums[b, 1], sums[b, 2] = sn, ss, sg
@@ -412,8 +418,7 @@ if numba is not None:
                 for i in range(1, h - 1):
                     up, mid, dn = d[c, i - 1], d[c, i], d[c, i + 1]
                     for j in range(1, w - 1):
-                        gx = (up[j + 1] - up[j - 1]) + 2.0 * (mid[j + 1] - mid[j - 1]) + (dn[j + 1] - dn[j - 1])
-                        gy = (dn[j - 1] - up[j - 1]) + 2.0 * (dn[j] - up[j]) + (dn[j + 1] - up[j + 1])
+                        gx, gy = _sobel_at(up, mid, dn, j)
                         sx[i + 1, j + 1] = gg * ((gx > 0.0) - (gx < 0.0))
                         sy[i + 1, j + 1] = gg * ((gy > 0.0) - (gy < 0.0))
                 for i in range(h):
