@@ -16,6 +16,7 @@ import torch
 from ..cameras import CameraRig
 from ..render import (MeshTopology, antialias_compact, interpolate_compact, mesh_normals, mesh_topology,
                       rasterize_compact, render_views, to_image, transform_pos)
+from .losses import union_box
 
 
 def window_matrix(box: tuple[int, int, int, int], resolution: int | Sequence[int]) -> np.ndarray:
@@ -84,9 +85,7 @@ class ViewRenderer:
         h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
         box = (0, h, 0, w)
         if crop_to is not None:
-            mb = _pixel_box(mvp, verts, resolution)  # where the mesh lands
-            b = crop_to if mb[1] <= mb[0] or mb[3] <= mb[2] else (
-                min(mb[0], crop_to[0]), max(mb[1], crop_to[1]), min(mb[2], crop_to[2]), max(mb[3], crop_to[3]))
+            b = union_box(_pixel_box(mvp, verts, resolution), crop_to)  # where the mesh lands, and the box
             if b[1] > b[0] and b[3] > b[2] and (b[1] - b[0], b[3] - b[2]) != (h, w):
                 box = b
                 mvp = torch.as_tensor(window_matrix(box, (h, w)), dtype=mvp.dtype, device=mvp.device) @ mvp

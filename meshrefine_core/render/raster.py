@@ -188,9 +188,9 @@ def rasterize_compact(pos_clip: torch.Tensor, faces: torch.Tensor, resolution: i
         pix = (view * h + prow) * w + pcol
         key = zbuf.index_select(0, pix)
         face = key & _LOW_MASK
+        zndc = (key >> 32).to(pos.dtype) * (1.0 / _DEPTH_SCALE) - 1.0
         ids = torch.zeros(b * h * w, dtype=torch.int32, device=dev)
         ids.index_copy_(0, pix, (face + 1).to(torch.int32))
-        zndc = (key >> 32).to(pos.dtype) * (1.0 / _DEPTH_SCALE) - 1.0
         vid = faces.index_select(0, face).t().contiguous()  # (3, P) corners of each pixel's face (row gather: fast)
         gvid = vid + view * nv
 
