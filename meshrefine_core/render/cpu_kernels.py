@@ -25,6 +25,8 @@ import warnings
 import numpy as np
 import torch
 
+from . import keys
+
 try:  # numba is a dependency, but a broken install must only cost speed
     import numba
     from numba import njit, prange
@@ -33,12 +35,12 @@ except Exception:  # pragma: no cover - exercised only without numba
 
 _STATE = {"ok": None}
 
-# The key layout of raster.py (kept literal here so the kernels compile without globals lookups).
-_DEPTH_SCALE = float(1 << 28)
+# the z-buffer's key layout, as the torch rasteriser's (module constants: numba freezes them at compile time)
+_DEPTH_SCALE = keys.DEPTH_SCALE
 _DEPTH_MAX = 2.0 * _DEPTH_SCALE
-_KEY_OUT = 1 << 62
-_KEY_BG = np.iinfo(np.int64).max
-_INSIDE_EPS = 1e-6
+_KEY_OUT = keys.KEY_OUT
+_KEY_BG = keys.KEY_BG
+_INSIDE_EPS = keys.INSIDE_EPS
 
 
 def enabled() -> bool:
@@ -477,7 +479,7 @@ if numba is not None:
                 out[b, i, 3] = -(ax * pos[b, i, 0] + ay * pos[b, i, 1] + az * pos[b, i, 2]) * q - gq[b, i] * q * q
 
     @njit(cache=True, parallel=True, nogil=True)
-    def _covered_full_kernel(zbuf, faces, nb, h, w, nv, like, depth_scale):  # pragma: no cover - compiled
+    def _covered_full_kernel(zbuf, faces, nb, h, w, nv, like):  # pragma: no cover - compiled
         counts = np.zeros(nb * h + 1, np.int64)
         for br in prange(nb * h):
             n = 0
@@ -510,7 +512,7 @@ if numba is not None:
                         vid[j, k] = faces[f, j]
                         gvid[j, k] = faces[f, j] + b * nv
                     px[k], py[k] = c, r
-                    zndc[k] = (key >> 32) * (1.0 / depth_scale) - 1.0
+                    zndc[k] = (key >> 32) * (1.0 / _DEPTH_SCALE) - 1.0
                     ids[i] = f + 1
                     k += 1
                 else:
@@ -619,13 +621,12 @@ def screen_backward(pos: torch.Tensor, h: int, w: int, gx, gy, gz, gq) -> torch.
     return torch.from_numpy(out)
 
 
-def covered_full(zbuf: torch.Tensor, faces: torch.Tensor, nb: int, h: int, w: int, nv: int, dtype: torch.dtype,
-                 depth_scale: float):
+def covered_full(zbuf: torch.Tensor, faces: torch.Tensor, nb: int, h: int, w: int, nv: int, dtype: torch.dtype):
     """The covered pixels of a z-buffer, in pixel order, and what the rasteriser derives from them:
     (pix, face, view, vid (3, P), gvid (3, P) = vid + view·V, px, py (pixel centres, ``dtype``),
     zndc (``dtype``), ids (B*H*W,) int32 face id + 1)."""
     like = np.empty(0, torch.empty(0, dtype=dtype).numpy().dtype)
-    out = _covered_full_kernel(_np(zbuf), _np(faces), int(nb), int(h), int(w), int(nv), like, float(depth_scale))
+    out = _covered_full_kernel(_np(zbuf), _np(faces), int(nb), int(h), int(w), int(nv), like)
     return tuple(torch.from_numpy(a) for a in out)
 
 

@@ -36,15 +36,15 @@ import torch
 
 from ..errors import InputError
 from . import cpu_kernels
+from .keys import DEPTH_SCALE as _DEPTH_SCALE
+from .keys import INSIDE_EPS as _INSIDE_EPS
+from .keys import KEY_BG as _KEY_BG
+from .keys import KEY_OUT as _KEY_OUT
+from .keys import LOW_MASK as _LOW_MASK
 
 #: Face ids are stored in float32 in ``rast``; they are exact up to 2**24.
 MAX_FACES = 1 << 24
-_DEPTH_SCALE = float(1 << 28)  # z_ndc in [-1, 1] -> [0, 2**29] in the key's high bits
 _DEPTH_OUT = float(1 << 30)  # added to the depth of slots outside their face
-_KEY_OUT = 1 << 62  # keys at or above this are not a face (outside slots, background)
-_KEY_BG = torch.iinfo(torch.int64).max
-_LOW_MASK = (1 << 32) - 1
-_INSIDE_EPS = 1e-6  # barycentric tolerance: a pixel centre exactly on a shared edge is never lost
 #: Bounding-box size classes per axis; boxes of sizes 1..4 fit exactly, larger ones are cut into 64-px tiles.
 _AXIS_SIZES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 _EXACT_SIZES = (1, 2, 3, 4)
@@ -211,8 +211,7 @@ def _rasterize_compact_compiled(pos: torch.Tensor, faces: torch.Tensor, h: int, 
     x, y, z, inv_w, xm, ortho = _CompiledScreen.apply(pos, h, w)
     with torch.no_grad():
         zbuf, backfacing = cpu_kernels.zbuffer(xm, y.detach(), z.detach(), faces, h, w, cull)
-        pix, face, view, vid, gvid, px, py, zndc, ids = cpu_kernels.covered_full(zbuf, faces, b, h, w, nv, pos.dtype,
-                                                                                 _DEPTH_SCALE)
+        pix, face, view, vid, gvid, px, py, zndc, ids = cpu_kernels.covered_full(zbuf, faces, b, h, w, nv, pos.dtype)
     lam = ScreenBarycentrics.apply(x.reshape(-1), y.reshape(-1), gvid, px, py, view, b)
     bary = lam
     if not ortho:  # perspective-correct: lambda_k / w_k, renormalised
