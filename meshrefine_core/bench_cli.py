@@ -10,7 +10,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
     from .worker import resolve_device
 
     bench_refine(args.meshes or None, iters=args.iters, coarse=args.coarse, json_path=args.json,
-                 device=resolve_device(args.device), perturb=getattr(args, "perturb", False))
+                 device=resolve_device(args.device), perturb=args.perturb)
     return 0
 
 

@@ -53,43 +53,35 @@ def bench_render(faces: int = 20000, resolution: int = 256, views: int = 6, repe
         target = render_views(bumpy, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
     tn, tm = target["normals"], target["mask"]
 
-    def forward(v):
-        out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
+    def render(v):
+        return render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
+
+    def l1(out):
         return (out["normals"] - tn).abs().mean() + (out["mask"] - tm).abs().mean()
 
-    # the render alone: outputs' backward from the loss's own (fixed) upstream gradients
-    v = v0.clone().requires_grad_(True)
-    out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
-    g_n, g_m = torch.autograd.grad((out["normals"] - tn).abs().mean() + (out["mask"] - tm).abs().mean(),
-                                   [out["normals"], out["mask"]])
-    rfwd, rbwd = [], []
-    for i in range(repeats + 3):
-        v = v0.clone().requires_grad_(True)
-        _sync(dev)
-        t0 = time.perf_counter()
-        out = render_views(v, f, rig, resolution, topology=topo, depth=False, cull_backfaces=cull_backfaces)
-        _sync(dev)
-        t1 = time.perf_counter()
-        torch.autograd.backward([out["normals"], out["mask"]], [g_n, g_m])
-        _sync(dev)
-        t2 = time.perf_counter()
-        if i >= 3:
-            rfwd.append((t1 - t0) * 1e3)
-            rbwd.append((t2 - t1) * 1e3)
-    fwd, bwd = [], []
-    for i in range(repeats + 3):
-        v = v0.clone().requires_grad_(True)
-        _sync(dev)
-        t0 = time.perf_counter()
-        loss = forward(v)
-        _sync(dev)
-        t1 = time.perf_counter()
-        loss.backward()
-        _sync(dev)
-        t2 = time.perf_counter()
-        if i >= 3:  # warm-up
-            fwd.append((t1 - t0) * 1e3)
-            bwd.append((t2 - t1) * 1e3)
+    def timed(forward, backward) -> tuple[list[float], list[float]]:
+        """Milliseconds of ``forward(v)`` and ``backward(forward's result)`` per repeat, after 3 warm-ups."""
+        fw, bw = [], []
+        for i in range(repeats + 3):
+            v = v0.clone().requires_grad_(True)
+            _sync(dev)
+            t0 = time.perf_counter()
+            y = forward(v)
+            _sync(dev)
+            t1 = time.perf_counter()
+            backward(y)
+            _sync(dev)
+            t2 = time.perf_counter()
+            if i >= 3:
+                fw.append((t1 - t0) * 1e3)
+                bw.append((t2 - t1) * 1e3)
+        return fw, bw
+
+    # the render alone: its outputs' backward from the loss's own (fixed) upstream gradients
+    out = render(v0.clone().requires_grad_(True))
+    g_n, g_m = torch.autograd.grad(l1(out), [out["normals"], out["mask"]])
+    rfwd, rbwd = timed(render, lambda o: torch.autograd.backward([o["normals"], o["mask"]], [g_n, g_m]))
+    fwd, bwd = timed(lambda v: l1(render(v)), lambda loss: loss.backward())
     tot = [a + b for a, b in zip(fwd, bwd)]
     res = {
         "faces": int(len(f)), "vertices": int(len(v0)), "views": views, "resolution": resolution,
