@@ -21,12 +21,6 @@ PREVIEW_ITEMS = [
 ]
 
 
-def _tag(self, context):
-    from . import compat
-
-    compat.tag_redraw_all()
-
-
 class MeshRefineSettings(bpy.types.PropertyGroup):
     prompt: StringProperty(name="Prompt", description="What the refined object is, e.g. 'a cute mouse'", default="")
     negative_prompt: StringProperty(name="Negative", description="What to avoid in the generated images", default="")
@@ -87,7 +81,9 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         default=False,
         description="Hide the selected coarse objects when the result is added",
     )
-    preview: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="single", update=_tag)
+    # No update= callback: the UI redraws on a property change anyway, and an EnumProperty with one makes
+    # Blender 4.2 crash at exit after the extension is uninstalled (docs/addon.md, Blender versions).
+    preview: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="single")
     decimate_faces: IntProperty(
         name="Decimate to", default=50_000, min=100, description="Target triangle count of 'Decimate a copy'"
     )

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One-step set-up on a fresh machine: creates .venv (Python 3.11), installs the pinned
-# CPU build of torch, the project (editable) and the test/Blender extras (bpy 5.0.1 wheel).
+# CPU build of torch, the project (editable) and the test and Blender extras (bpy 5.0.1 wheel).
 # Idempotent: a second run only checks that the install matches pyproject.toml.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,6 +17,6 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
   # torch first and pinned: an unpinned torch would pull a multi-GB CUDA build
   .venv/bin/python -m pip install -q "torch==2.13.0" "numpy>=1.26,<2"
-  .venv/bin/python -m pip install -q -e ".[test]"
+  .venv/bin/python -m pip install -q -e ".[test,blender]"
   echo "$want" > "$stamp"
 fi
