@@ -3,9 +3,10 @@
 
     python build.py [--out dist] [--wheels DIR] [--split-platforms] [--blender-ext PATH]
 
-The zip holds the add-on (``addon/`` at the zip's root, with ``blender_manifest.toml``) and the core
+The zip holds the add-on (``addon/`` at the zip's root, with ``blender_manifest.toml``), the core
 as a subpackage (``meshrefine_core/``), so the add-on imports it relatively and the worker gets the
-extension folder on its PYTHONPATH. ``--wheels DIR`` bundles the ``*.whl`` files in DIR (e.g. made
+extension folder on its PYTHONPATH, and ``requirements.txt``: pyproject.toml's dependencies, the
+one list, which the add-on's installer reads (addon/deps.py). ``--wheels DIR`` bundles the ``*.whl`` files in DIR (e.g. made
 with ``pip download --only-binary=:all: --dest DIR torch==2.13.0 ...`` for each target platform) and
 lists them in the manifest, for offline installs; Blender installs bundled wheels itself.
 
@@ -27,6 +28,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from addon import deps  # bpy-free: the requirement list's reader and its file name
+
 ROOT = Path(__file__).resolve().parent
 ADDON = ROOT / "addon"
 CORE = ROOT / "meshrefine_core"
@@ -44,6 +47,12 @@ def core_ignore(folder: str, names: list[str]) -> set[str]:
 
 class BuildError(RuntimeError):
     pass
+
+
+def requirements_text() -> str:
+    """``requirements.txt`` of the extension: pyproject.toml's ``[project] dependencies``, one per line."""
+    head = "# The core's dependencies, written by build.py from pyproject.toml (do not edit here).\n"
+    return head + "".join(r + "\n" for r in deps.pyproject_requirements(str(ROOT / "pyproject.toml")))
 
 
 def find_blender_ext(explicit: str | None = None) -> Path:
@@ -108,6 +117,7 @@ def stage(dest: Path, wheels_dir: str | None = None) -> Path:
             shutil.copy2(w, dest / "wheels" / w.name)
             wheels.append(w.name)
     (dest / "blender_manifest.toml").write_text(manifest_text(wheels))
+    (dest / deps.REQUIREMENTS_FILE).write_text(requirements_text())
     if (ROOT / "LICENSE").is_file():
         shutil.copy2(ROOT / "LICENSE", dest / "LICENSE")
     return dest

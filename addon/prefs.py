@@ -1,5 +1,8 @@
 """Add-on preferences: the worker's interpreter and dependencies, models, cache, device, setup check."""
 
+import os
+import shutil
+import sys
 from types import SimpleNamespace
 
 import bpy
@@ -16,6 +19,7 @@ ADDON_ID = __package__
 DEFAULTS = dict(
     python_mode="BLENDER",
     python_path="",
+    deps_path="",
     flavour="CPU",
     models_dir="",
     cache_dir="",
@@ -28,6 +32,7 @@ DEFAULTS = dict(
 
 #: What "Check setup" and "Install" found, shown in the preferences (runtime only).
 SETUP_REPORT: list[tuple[bool, str]] = []
+#: The install or kernel warm-up running in the background (one at a time) and its last report.
 INSTALL = {"job": None, "report": ""}
 
 
@@ -43,8 +48,20 @@ class MeshRefinePreferences(bpy.types.AddonPreferences):
                 "Blender's Python + add-on folder",
                 "Run the worker with Blender's own Python and the dependencies installed below",
             ),
-            ("EXTERNAL", "Another interpreter", "A Python 3.11 that already has torch and the other dependencies"),
+            (
+                "EXTERNAL",
+                "Another interpreter",
+                "A Python 3.11-3.13 that already has torch and the other dependencies",
+            ),
         ],
+    )
+    deps_path: StringProperty(
+        name="Dependency folder",
+        subtype="DIR_PATH",
+        default="",
+        description="Where Install dependencies puts torch & co (a 'pyXY' folder per Python version is made "
+        "inside); empty: Blender's user data folder of this Blender version, which updating or removing "
+        "the extension leaves alone",
     )
     python_path: StringProperty(
         name="Interpreter",
@@ -113,12 +130,15 @@ class MeshRefinePreferences(bpy.types.AddonPreferences):
             row = col.row(align=True)
             row.prop(self, "flavour", expand=True)
             row.operator("meshrefine.install_deps", icon="IMPORT")
-            col.label(text=f"Folder: {deps_dir()}")
+            col.prop(self, "deps_path")
+            row = col.row()
+            row.label(text=f"Folder: {deps_dir(self)}")
+            row.operator("meshrefine.remove_deps", text="", icon="TRASH")
             if not compat.online_access_allowed():
                 col.label(text="Online access is off (Preferences > System): installing is disabled", icon="ERROR")
         job = INSTALL["job"]
         if job is not None and not job.done():
-            col.label(text=f"Installing… {job.last_line()[:90]}", icon="SORTTIME")
+            col.label(text=f"Working… {job.last_line()[:100]}", icon="SORTTIME")
         elif INSTALL["report"]:
             col.label(text=INSTALL["report"][:160], icon="INFO")
         col.separator()
@@ -143,8 +163,19 @@ def get_prefs(context=None):
     return SimpleNamespace(**DEFAULTS)
 
 
-def deps_dir() -> str:
-    return compat.extension_user_dir(ADDON_ID, "deps")
+def deps_dir(prefs=None) -> str:
+    """The folder Install dependencies fills: ``<base>/py<major><minor>`` for Blender's Python, with
+    <base> the preference or ``<Blender user data of this version>/meshrefine/deps``. It is outside
+    the extension's own folders, so updating or uninstalling the extension keeps it (Blender removes
+    ``extensions/.user/<repo>/<id>`` with the extension); a Python version of its own, because
+    compiled wheels are per Python."""
+    prefs = prefs or get_prefs()
+    base = getattr(prefs, "deps_path", "")
+    if base:
+        base = bpy.path.abspath(base)
+    else:
+        base = bpy.utils.user_resource("DATAFILES", path=os.path.join("meshrefine", "deps"))
+    return os.path.join(base, deps.python_tag(sys.version_info))
 
 
 def interpreter(prefs) -> str:
@@ -162,7 +193,7 @@ def worker_config(prefs, device: str | None = None) -> WorkerConfig:
     return WorkerConfig(
         python=interpreter(prefs),
         core_parent=CORE_PARENT,
-        deps_dir=deps_dir() if prefs.python_mode == "BLENDER" else "",
+        deps_dir=deps_dir(prefs) if prefs.python_mode == "BLENDER" else "",
         device=device or prefs.device,
         env=env,
         plugins=[p.strip() for p in prefs.worker_plugins.split(",") if p.strip()],
@@ -186,22 +217,47 @@ class MESHREFINE_OT_install_deps(bpy.types.Operator):
             INSTALL["report"] = msg
             self.report({"ERROR"}, msg)
             return {"CANCELLED"}
-        job = INSTALL["job"]
-        if job is not None and not job.done():
-            self.report({"WARNING"}, "an installation is already running")
+        if task_running():
+            self.report({"WARNING"}, "an installation or kernel compilation is already running")
             return {"CANCELLED"}
         prefs = get_prefs(context)
-        cmd = deps.pip_command(deps.blender_python(), deps_dir(), flavour=prefs.flavour)
-        return start_install(cmd, self.report)
+        target, python = deps_dir(prefs), deps.blender_python()
+        try:
+            reqs = deps.requirements()
+            cmd = deps.pip_command(python, target, reqs, flavour=prefs.flavour)
+        except (ValueError, OSError) as e:
+            INSTALL["report"] = str(e)
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        version, flavour = ".".join(map(str, sys.version_info[:3])), prefs.flavour  # the thread never reads bpy
+        steps = [
+            deps.Step(cmd, deps.parse_pip_output, then=lambda: deps.write_stamp(target, reqs, flavour, version)),
+            warmup_step(prefs),
+        ]
+        return start_task(deps.Task(steps), "installing dependencies", self.report)
 
 
-def start_install(cmd: list[str], report) -> set:
-    """Run pip; synchronously in background mode, else on a thread polled by a timer."""
-    job = deps.PipInstall(cmd)
+def warmup_step(prefs):
+    """``meshrefine warmup`` with the worker's interpreter and environment (compiles the CPU kernels)."""
+    from .worker_client import build_env
+
+    cfg = worker_config(prefs)
+    return deps.Step(deps.warmup_command(cfg.python), deps.parse_warmup_output, env=build_env(cfg))
+
+
+def start_task(job, what: str, report, on_done=None) -> set:
+    """Run ``job`` (a deps.Task); synchronously in background mode, else on a thread polled by a
+    timer that shows its progress in the preferences and the status bar."""
     INSTALL["job"], INSTALL["report"] = job, ""
+
+    def finish(res):
+        INSTALL["report"] = res.report()
+        if on_done is not None:
+            on_done(res)
+
     if not compat.timers_work():
         res = job.run()
-        INSTALL["report"] = res.report()
+        finish(res)
         report({"INFO"} if res.ok else {"ERROR"}, INSTALL["report"])
         return {"FINISHED"} if res.ok else {"CANCELLED"}
     job.start()
@@ -209,15 +265,20 @@ def start_install(cmd: list[str], report) -> set:
     def poll():
         compat.tag_redraw_all()
         if not job.done():
-            compat.set_status_text(f"MeshRefine: installing dependencies… {job.last_line()[:80]}")
+            compat.set_status_text(f"MeshRefine: {what}… {job.last_line()[:90]}")
             return 0.5
-        INSTALL["report"] = job.result.report()
+        finish(job.result)
         compat.set_status_text(None)
         return None
 
     bpy.app.timers.register(poll, first_interval=0.5)
-    report({"INFO"}, "installing dependencies (see the add-on preferences for progress)")
+    report({"INFO"}, f"MeshRefine: {what} (progress in the add-on preferences and the status bar)")
     return {"FINISHED"}
+
+
+def task_running() -> bool:
+    job = INSTALL["job"]
+    return job is not None and not job.done()
 
 
 class MESHREFINE_OT_check_setup(bpy.types.Operator):
@@ -229,19 +290,60 @@ class MESHREFINE_OT_check_setup(bpy.types.Operator):
     def execute(self, context):
         from .worker_client import build_env
 
+        if task_running():
+            self.report({"WARNING"}, "an installation or kernel compilation is already running")
+            return {"CANCELLED"}
         prefs = get_prefs(context)
         cfg = worker_config(prefs)
         found = deps.probe(cfg.python, build_env(cfg))
         SETUP_REPORT[:] = deps.summarise_probe(found, bpy.path.abspath(prefs.models_dir) if prefs.models_dir else "")
+        if prefs.python_mode == "BLENDER":
+            try:
+                problem = deps.stamp_problem(cfg.deps_dir, deps.requirements(), found.get("python", ""))
+            except (OSError, ValueError) as e:
+                problem = str(e)
+            if problem:
+                SETUP_REPORT.append((False, problem + ": press Install dependencies again"))
         missing = [t for ok, t in SETUP_REPORT if not ok]
         if missing:
             self.report({"WARNING"}, f"setup incomplete: {'; '.join(missing[:4])}")
-        else:
-            self.report({"INFO"}, "setup complete: every dependency was found")
+            return {"FINISHED"}
+
+        def kernels_done(res):
+            SETUP_REPORT.append((res.ok, res.report()))
+
+        # every module is there: compile the CPU kernels now (seconds when they are already cached)
+        return start_task(deps.Task([warmup_step(prefs)]), "compiling the CPU kernels", self.report, kernels_done)
+
+
+class MESHREFINE_OT_remove_deps(bpy.types.Operator):
+    """Delete the dependency folder of this Blender's Python (Install dependencies fills it again)"""
+
+    bl_idname = "meshrefine.remove_deps"
+    bl_label = "Remove dependencies"
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_confirm(self, event)
+
+    def execute(self, context):
+        if task_running():
+            self.report({"WARNING"}, "an installation or kernel compilation is running")
+            return {"CANCELLED"}
+        target = deps_dir(get_prefs(context))
+        if not os.path.isdir(target):
+            self.report({"INFO"}, f"MeshRefine: {target} does not exist")
+            return {"CANCELLED"}
+        if not os.path.isfile(os.path.join(target, deps.STAMP_FILE)) and os.listdir(target):
+            msg = f"{target} was not made by Install dependencies (no {deps.STAMP_FILE}): delete it yourself"
+            self.report({"ERROR"}, f"MeshRefine: {msg}")
+            return {"CANCELLED"}
+        shutil.rmtree(target)
+        INSTALL["report"] = f"removed {target}"
+        self.report({"INFO"}, f"MeshRefine: removed {target}")
         return {"FINISHED"}
 
 
-CLASSES = (MeshRefinePreferences, MESHREFINE_OT_install_deps, MESHREFINE_OT_check_setup)
+CLASSES = (MeshRefinePreferences, MESHREFINE_OT_install_deps, MESHREFINE_OT_check_setup, MESHREFINE_OT_remove_deps)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

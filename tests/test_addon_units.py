@@ -354,16 +354,77 @@ def test_worker_client_bad_interpreter_and_env(tmp_path):
 
 
 # --------------------------------------------------------------------------- dependencies
-def test_requirements_match_pyproject():
-    deps_pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    assert sorted(deps.REQUIREMENTS) == sorted(deps_pyproject)
+def test_requirements_have_one_source(tmp_path):
+    """pyproject.toml's list is the installer's, in a checkout and in the built extension; no copy in addon/."""
+    import build
+
+    want = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert deps.requirements() == want  # the checkout: read from pyproject.toml
+    staged = build.stage(tmp_path / "ext")
+    assert deps.requirements(str(staged)) == want  # the extension: build.py's requirements.txt
+    import re
+
+    for path in (ROOT / "addon").glob("*.py"):  # no hand-kept copy: no quoted requirement with a version
+        assert not re.search(r"[\"'](numpy|torch|scipy|trimesh)\s*[<>=~]=?\s*\d", path.read_text()), path
+    with pytest.raises(FileNotFoundError, match="build.py"):
+        deps.requirements(str(tmp_path / "nowhere" / "addon"))
+    # numpy follows what Blender bundles: 1.26 with Python 3.11 (4.2-5.0), 2.x with 3.13 (5.1+)
+    from packaging.markers import Marker
+    from packaging.requirements import Requirement
+
+    def numpy_for(py):
+        reqs = [Requirement(r) for r in want if r.startswith("numpy")]
+        return [str(r.specifier) for r in reqs if r.marker is None or r.marker.evaluate({"python_version": py})]
+
+    assert numpy_for("3.11") == ["<2,>=1.26"] and numpy_for("3.13") == ["<3,>=2.1"]
+    assert Marker("python_version < '3.13'")  # packaging is importable here (pip vendors its own)
 
 
-def test_pip_command_and_probe(tmp_path, monkeypatch):
-    cmd = deps.pip_command("py", "/t", flavour="CUDA")
-    assert cmd[:4] == ["py", "-m", "pip", "install"] and "--target" in cmd and "/t" in cmd
-    assert cmd[cmd.index("--index-url") + 1] == deps.TORCH_INDEX["CUDA"] and "torch==2.13.0" in cmd
-    assert "--index-url" not in deps.pip_command("py", "/t", requirements=["tqdm"])
+@pytest.mark.parametrize(
+    "flavour, platform, requirement, index",
+    [
+        ("CPU", "linux", "torch==2.13.0+cpu", deps.TORCH_INDEX + "cpu"),
+        ("CUDA", "linux", "torch==2.13.0", ""),  # PyPI's Linux wheels are the CUDA build
+        ("CPU", "win32", "torch==2.13.0+cpu", deps.TORCH_INDEX + "cpu"),
+        ("CUDA", "win32", "torch==2.13.0+cu130", deps.TORCH_INDEX + "cu130"),
+        ("CPU", "darwin", "torch==2.13.0", ""),
+    ],
+)
+def test_torch_build_is_chosen_on_purpose(flavour, platform, requirement, index):
+    choice = deps.torch_choice("torch==2.13.0", flavour, platform)
+    assert (choice.requirement, choice.index) == (requirement, index)
+    cmd = deps.pip_command("py", "/t", ["numpy>=1.26", "torch==2.13.0"], flavour=flavour, platform=platform)
+    assert cmd[:4] == ["py", "-m", "pip", "install"] and cmd[cmd.index("--target") + 1] == "/t"
+    assert "--only-binary=:all:" in cmd and cmd[-2:] == ["numpy>=1.26", requirement]
+    if index:
+        assert cmd[cmd.index("--index-url") + 1] == index and cmd[cmd.index("--extra-index-url") + 1] == deps.PYPI
+    else:
+        assert "--index-url" not in cmd
+
+
+def test_torch_choice_refusals():
+    with pytest.raises(ValueError, match="no CUDA PyTorch for macOS"):
+        deps.torch_choice("torch==2.13.0", "CUDA", "darwin")
+    with pytest.raises(ValueError, match="must pin one version"):
+        deps.torch_choice("torch>=2.1", "CPU", "linux")
+    with pytest.raises(ValueError, match="unknown PyTorch flavour"):
+        deps.torch_choice("torch==2.13.0", "ROCm", "linux")
+    assert "--index-url" not in deps.pip_command("py", "/t", ["tqdm"])  # no torch, no index
+    assert deps.python_tag((3, 13, 1)) == "py313"
+
+
+def test_install_stamp(tmp_path):
+    reqs = ["numpy>=1.26", "torch==2.13.0"]
+    assert deps.stamp_problem(str(tmp_path), reqs, "3.11.9") == ""  # nothing installed by MeshRefine: the probe decides
+    deps.write_stamp(str(tmp_path), reqs, "CPU", "3.11.9")
+    assert deps.stamp_problem(str(tmp_path), list(reversed(reqs)), "3.11.2") == ""
+    assert "Python 3.11.9" in deps.stamp_problem(str(tmp_path), reqs, "3.13.0")
+    assert "another version" in deps.stamp_problem(str(tmp_path), reqs + ["xatlas"], "3.11.9")
+    (tmp_path / deps.STAMP_FILE).write_text("{broken")
+    assert "unreadable" in deps.stamp_problem(str(tmp_path), reqs, "3.11.9")
+
+
+def test_probe(tmp_path, monkeypatch):
     # the real probe, on a few modules (importing all of diffusers & co takes ~15 s on 2 busy cores)
     monkeypatch.setattr(deps, "PROBE_MODULES", ["numpy", "meshrefine_core", "mr_no_such_module"])
     found = deps.probe(sys.executable, build_env(WorkerConfig(core_parent=str(ROOT))))
@@ -374,8 +435,12 @@ def test_pip_command_and_probe(tmp_path, monkeypatch):
     assert "does not exist" in deps.probe(str(tmp_path / "nope"), {})["error"]
 
 
-def test_pip_install_from_a_local_wheel(tmp_path):
-    """The installer's real pip path, offline: a tiny local package into a --target folder."""
+def test_pip_install_from_a_local_wheel_then_warmup(tmp_path):
+    import re
+
+    """The installer's real path, offline: pip puts a tiny local package into a --target folder, the
+    stamp is written, then the kernel warm-up (``meshrefine warmup --json``) runs and is reported;
+    a failing pip stops the task before the warm-up."""
     src = tmp_path / "src"
     (src / "mr_tiny_pkg").mkdir(parents=True)
     (src / "mr_tiny_pkg" / "__init__.py").write_text("__version__ = '1.2.3'\n")
@@ -392,24 +457,52 @@ def test_pip_install_from_a_local_wheel(tmp_path):
         capture_output=True,
     )
     target = tmp_path / "deps"
-    cmd = deps.pip_command(
-        sys.executable,
-        str(target),
-        requirements=["mr-tiny-pkg"],
-        extra_args=["--no-index", "--find-links", str(wheels)],
+    local = ["--no-index", "--find-links", str(wheels)]
+    cmd = deps.pip_command(sys.executable, str(target), ["mr-tiny-pkg"], extra_args=local)
+    env = build_env(WorkerConfig(core_parent=str(ROOT), deps_dir=str(target)))
+    task = deps.Task(
+        [
+            deps.Step(
+                cmd, deps.parse_pip_output, then=lambda: deps.write_stamp(str(target), ["mr-tiny-pkg"], "CPU", "3.11")
+            ),
+            deps.Step(deps.warmup_command(sys.executable), deps.parse_warmup_output, env=env),
+        ]
     )
-    res = deps.PipInstall(cmd).run()
-    assert res.ok and any("mr-tiny-pkg" in s or "mr_tiny_pkg" in s for s in res.installed), res.lines
+    res = task.run()
+    assert res.ok, res.lines
+    assert any("mr-tiny-pkg" in s or "mr_tiny_pkg" in s for s in res.installed), res.lines
     assert (target / "mr_tiny_pkg" / "__init__.py").exists()
-    bad = deps.PipInstall(
-        deps.pip_command(
-            sys.executable,
-            str(target),
-            requirements=["mr-no-such-pkg"],
-            extra_args=["--no-index", "--find-links", str(wheels)],
-        )
+    assert deps.stamp_problem(str(target), ["mr-tiny-pkg"], "3.11.4") == ""
+    assert [s.label for s in res.steps] == ["installation", "compiling the CPU kernels"]
+    assert re.search(r"CPU kernels ready \(\d+ compiled now, (\d+) of \1 cached", res.report()), res.report()
+    assert any(deps.warmup_event(ln).get("type") == "progress" for ln in res.lines)
+
+    bad = deps.Task(
+        [
+            deps.Step(
+                deps.pip_command(sys.executable, str(target), ["mr-no-such-pkg"], extra_args=local),
+                deps.parse_pip_output,
+            ),
+            deps.Step(deps.warmup_command(sys.executable), deps.parse_warmup_output, env=env),
+        ]
     ).run()
-    assert not bad.ok and "mr-no-such-pkg" in bad.report()
+    assert not bad.ok and "mr-no-such-pkg" in bad.report() and len(bad.steps) == 1
+
+
+def test_warmup_output_parsing():
+    ok = deps.parse_warmup_output(
+        [
+            '{"type": "progress", "step": 0, "total": 3, "message": "compiling x"}',
+            "numba noise",
+            '{"type": "done", "seconds": 61.5, "kernels": 22, "cached": 22, "compiled_now": 25}',
+        ],
+        0,
+    )
+    assert ok.ok and ok.summary == "CPU kernels ready (25 compiled now, 22 of 22 cached, 62 s)"
+    err = deps.parse_warmup_output(['{"type": "error", "message": "numba cannot compile here"}'], 1)
+    assert not err.ok and err.errors == ["numba cannot compile here"]
+    crash = deps.parse_warmup_output(["Traceback ...", "ImportError: no numba"], 1)
+    assert not crash.ok and crash.errors == ["ImportError: no numba"]
 
 
 # --------------------------------------------------------------------------- the tests' stage plug-in

@@ -258,6 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--resolution", type=int, default=256)
     bt.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_render"))
 
+    w = sub.add_parser(
+        "warmup",
+        help="compile the CPU kernels now (once per install), so the first refinement does not",
+        description="Run every compiled CPU kernel once on a tiny mesh, so numba compiles it into its disk "
+        "cache now (one to two minutes on 2 cores the first time, seconds afterwards).",
+    )
+    w.add_argument("--json", action="store_true", help="one JSON object per line (progress, then a summary)")
+    w.set_defaults(func=_lazy("meshrefine_core.cli.warmup", "cli_warmup"))
+
     m = sub.add_parser(
         "models",
         parents=[common],

@@ -8,8 +8,11 @@ inside each Function); each gradient-free pass is one function that does the sam
 
 The torch code is the reference and what CUDA/MPS tensors run; tests/test_cpu_kernels.py holds
 the two backends to each other. ``MESHREFINE_KERNELS=torch`` turns the kernels off. numba
-compiles each kernel once per machine (cached on disk next to its module); where numba is
-missing or cannot compile, :func:`enabled` is False (with a warning) and the torch code runs.
+compiles each kernel once per machine (cached on disk next to its module, or where
+``NUMBA_CACHE_DIR`` says); where numba is missing or cannot compile, :func:`enabled` is False
+(with a warning) and the torch code runs. Every kernel is made with this module's :func:`njit`,
+which records it, so :func:`kernel_cache_state` can say how many are compiled and cached
+(``meshrefine warmup``, cli/warmup.py, compiles them ahead of the first refinement).
 """
 
 from __future__ import annotations
@@ -22,12 +25,39 @@ import torch
 
 try:  # numba is a dependency, but a broken install must only cost speed
     import numba
-    from numba import njit, prange
+    from numba import prange
 except Exception:  # noqa: BLE001  # pragma: no cover - exercised only without numba
     numba = None
-    njit = prange = None
+    prange = None
 
 _STATE = {"ok": None}
+#: Every compiled kernel of the core, in definition order (see :func:`njit`).
+KERNELS: list = []
+
+
+def njit(**options):
+    """``numba.njit(**options)`` that also records the kernel in :data:`KERNELS`."""
+
+    def compile_later(func):
+        dispatcher = numba.njit(**options)(func)
+        KERNELS.append(dispatcher)
+        return dispatcher
+
+    return compile_later
+
+
+def kernel_cache_state() -> dict:
+    """How many of the recorded kernels have compiled code in numba's disk cache for their current
+    source: ``{"kernels": N, "cached": M, "compiled_now": K}`` (K: compiled in this process, not
+    loaded from the cache). ``cached`` is None where numba's cache cannot be read (its index is
+    numba's internal format; only an unknown, never a wrong, answer comes out of a change there)."""
+    disk = [k for k in KERNELS if k.stats.cache_path]  # helpers inlined into their callers have no cache
+    compiled_now = sum(sum(k.stats.cache_misses.values()) for k in disk)
+    try:
+        cached = sum(1 for k in disk if k._cache._cache_file._load_index())
+    except Exception:  # noqa: BLE001  # numba's private cache API changed: say "unknown"
+        cached = None
+    return {"kernels": len(disk), "cached": cached, "compiled_now": compiled_now}
 
 
 def enabled() -> bool:

@@ -20,6 +20,7 @@ import trimesh
 from ..job.cameras import CameraRig
 from ..job.folder import atomic_write_text
 from ..job.params import choice
+from ..mesh import backend
 from ..mesh.io import save_mesh
 from ..refine.optimize import refine_mesh
 from ..refine.params import RefineParams
@@ -27,6 +28,14 @@ from ..refine.targets import RefineTargets
 from .prepare import job_normalisation, load_coarse
 
 TARGET_FOLDERS = ("multiview", "render")
+#: What the first refinement after an install says while numba compiles its kernels (cli/warmup.py).
+COMPILING = "compiling the CPU kernels, once after an install (1-2 min on 2 cores; `meshrefine warmup` does it ahead)"
+
+
+def kernels_ready() -> bool:
+    """Whether every CPU kernel is in numba's disk cache (unknown counts as ready: no false alarm)."""
+    state = backend.kernel_cache_state()
+    return state["cached"] is None or state["cached"] >= state["kernels"]
 
 
 @dataclass
@@ -55,6 +64,8 @@ def run(ctx) -> dict:
         return str(preview_path)
 
     ctx.log(f"refine: {len(faces)} faces, {p.iters} iterations, targets from {folder}/")
+    if str(ctx.device).startswith("cpu") and backend.enabled() and not kernels_ready():
+        ctx.report(0, p.iters, COMPILING)
     v, f, log = refine_mesh(
         verts, faces, targets, rig, p, progress=ctx.progress, cancel=ctx.cancel, snapshot=snapshot, device=ctx.device
     )
