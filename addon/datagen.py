@@ -237,27 +237,43 @@ def configure_colour_scene(scene, opts: DatagenOptions) -> None:
 
 
 def render_colour_views(scene, rig: "cameras.CameraRig", out_dir: Path, opts: DatagenOptions) -> list[Path]:
-    """``rgb_XX.png`` of the scene's objects from the rig's six views (Blender writes them)."""
+    """``rgb_XX.png`` of the scene's objects from the rig's six views (Blender writes them).
+
+    The camera, key light and world it adds are removed afterwards (the scene's own camera and
+    world are put back), so it can render a temporary scene inside a user's file too.
+    """
     from mathutils import Matrix
 
+    old_world, old_camera = scene.world, scene.camera
     configure_colour_scene(scene, opts)
-    if opts.sun_strength > 0:
-        _key_light(scene, rig, opts.sun_strength)
+    added = [(scene.world, bpy.data.worlds)]
     cam_data = bpy.data.cameras.new("MeshRefine datagen camera")
-    cam_data.type = "ORTHO"
-    cam_data.ortho_scale = rig.ortho_scale
-    cam_data.clip_start, cam_data.clip_end = rig.near, rig.far
-    cam_data.sensor_fit = "AUTO"
     cam = bpy.data.objects.new("MeshRefine datagen camera", cam_data)
-    scene.collection.objects.link(cam)
-    scene.camera = cam
-    paths = []
-    for i, view in enumerate(rig.views):
-        cam.matrix_world = Matrix(view.camera_to_world.tolist())
-        paths.append(out_dir / folder.view_file("rgb", i))
-        scene.render.filepath = str(paths[-1])
-        bpy.ops.render.render(write_still=True, scene=scene.name)
-    return paths
+    added += [(cam, bpy.data.objects), (cam_data, bpy.data.cameras)]
+    try:
+        if opts.sun_strength > 0:
+            sun = _key_light(scene, rig, opts.sun_strength)
+            added += [(sun, bpy.data.objects), (sun.data, bpy.data.lights)]
+        cam_data.type = "ORTHO"
+        cam_data.ortho_scale = rig.ortho_scale
+        cam_data.clip_start, cam_data.clip_end = rig.near, rig.far
+        cam_data.sensor_fit = "AUTO"
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+        paths = []
+        for i, view in enumerate(rig.views):
+            cam.matrix_world = Matrix(view.camera_to_world.tolist())
+            paths.append(out_dir / folder.view_file("rgb", i))
+            scene.render.filepath = str(paths[-1])
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+        return paths
+    finally:
+        scene.world, scene.camera = old_world, old_camera
+        for block, coll in added:  # objects first, then their data
+            try:
+                coll.remove(block)
+            except (ReferenceError, RuntimeError):
+                pass
 
 
 # --------------------------------------------------------------------------- one object

@@ -17,6 +17,12 @@ STEP_ITEMS = [
     ("REFINE", "Refine", "Stage 3: optimise the mesh against the six normal views"),
     ("TEXTURE", "Texture", "Texture the refined mesh from the six colour views"),
     ("ALL", "Run all", "Every stage in order"),
+    (
+        "REFERENCE",
+        "Refine toward reference",
+        "Refine the selection toward the Reference object: Blender renders its normals and masks as "
+        "stage 3's targets (needs no model weights); with Texture on, also textures from its colours",
+    ),
 ]
 
 

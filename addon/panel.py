@@ -43,6 +43,9 @@ class VIEW3D_PT_meshrefine(_Base, bpy.types.Panel):
         row = box.row()
         row.scale_y = 1.4
         _step(row, "ALL", "Run all", "PLAY")
+        box.separator()
+        box.prop(s, "reference")
+        _step(box.row(), "REFERENCE", "Refine toward reference", "MOD_SHRINKWRAP")
         _status(layout, st)
 
 

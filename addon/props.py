@@ -1,7 +1,9 @@
 """Scene settings (saved with the .blend) and the runtime job state (window manager, not saved)."""
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from .selection import GEOMETRY_TYPES
 
 DEVICE_ITEMS = [
     ("PREFS", "Preferences", "Use the device chosen in the add-on preferences"),
@@ -19,6 +21,11 @@ PREVIEW_ITEMS = [
     ("masks", "Masks", "Stage 2: the six foreground masks"),
     ("coarse", "Coarse", "The six normal renders of the coarse mesh"),
 ]
+
+
+def _is_geometry(_settings, obj) -> bool:
+    """The Reference field offers only objects that can have surface geometry (the selection's types)."""
+    return obj.type in GEOMETRY_TYPES
 
 
 class MeshRefineSettings(bpy.types.PropertyGroup):
@@ -69,6 +76,14 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         items=[("-Y", "-Y", "Blender's front"), ("+Y", "+Y", ""), ("+X", "+X", ""), ("-X", "-X", "")],
     )
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="PREFS")
+    # No update= callback (see preview below). A deleted object clears the pointer by itself.
+    reference: PointerProperty(
+        name="Reference",
+        type=bpy.types.Object,
+        poll=_is_geometry,
+        description="A detailed object to refine the selection toward ('Refine toward reference'): "
+        "Blender renders its normals and masks as stage 3's targets, so no model weights are needed",
+    )
     job_dir: StringProperty(
         name="Job folder",
         subtype="DIR_PATH",

@@ -138,7 +138,16 @@ def remove_object(name: str) -> None:
         bpy.data.meshes.remove(mesh)
 
 
-def create_result_object(base: str, collection: str, ply_path: str, norm: dict, job_root: str = "") -> str:
+#: Custom properties of a result object: the job folder it came from, and the sha256 of the
+#: ``refine/refined.ply`` it shows. Texture finds the object by them (a renamed result is still
+#: found; one showing an earlier refine, or another job's, is not reused).
+JOB_PROP = "meshrefine_job"
+REFINE_PROP = "meshrefine_refined_sha256"
+
+
+def create_result_object(
+    base: str, collection: str, ply_path: str, norm: dict, job_root: str = "", refine_hash: str = ""
+) -> str:
     """The refined mesh as a new object ``<base>_refined`` at the coarse selection's place and size."""
     v, f = ply.read_ply(ply_path)
     local, loc = world_mesh(v, norm)
@@ -147,9 +156,34 @@ def create_result_object(base: str, collection: str, ply_path: str, norm: dict, 
     compat.shade_smooth(mesh)
     obj = bpy.data.objects.new(name, mesh)
     obj.location = loc
-    obj["meshrefine_job"] = job_root
+    obj[JOB_PROP] = job_root
+    obj[REFINE_PROP] = refine_hash or ""
     _collection(collection).objects.link(obj)
     return obj.name
+
+
+def find_result_object(job_root: str, refine_hash: str, prefer: str = "", exclude=()) -> str:
+    """The name of an existing result object of ``job_root`` showing the refine ``refine_hash``, or "".
+
+    Matched by the custom properties :data:`JOB_PROP` and :data:`REFINE_PROP` (not by name, so a
+    renamed result is found; a result of an earlier refine, or of another job, is not). ``prefer``
+    (the name the panel last showed) wins among several (e.g. after Shift+D); ``exclude`` (the
+    coarse objects) is never returned, so the user's own objects are never modified.
+    """
+    if not job_root or not refine_hash:
+        return ""
+    found = sorted(
+        o.name
+        for o in bpy.data.objects
+        if o.type == "MESH"
+        and o.name not in exclude
+        and not o.get("meshrefine_preview")
+        and o.get(JOB_PROP) == job_root
+        and o.get(REFINE_PROP) == refine_hash
+    )
+    if prefer in found:
+        return prefer
+    return found[0] if found else ""
 
 
 def apply_texture(obj_name: str, glb_path: str, norm: dict) -> str:

@@ -91,6 +91,38 @@ def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES) -> Coarse
     return CoarseInput(np.concatenate(verts), np.concatenate(faces), used, base.name, collection, skipped)
 
 
+def reference_triangles(context, obj, coarse_objects=()) -> tuple[np.ndarray, np.ndarray]:
+    """World-space evaluated triangles of the reference object ``obj`` ("Refine toward reference").
+
+    The same depsgraph path as the coarse selection (:func:`evaluated_triangles`). Refused with a
+    message: no reference; the reference is one of ``coarse_objects`` (it would be refined toward
+    itself); not a geometry object; zero scale; no faces.
+    """
+    if obj is None:
+        raise InputError(
+            "no reference object is chosen",
+            "pick the detailed object to refine toward in the panel's Reference field",
+        )
+    if obj.name in coarse_objects:
+        raise InputError(
+            f"the reference '{obj.name}' is one of the selected coarse objects",
+            "select only the coarse objects, and choose another (detailed) object as the reference",
+        )
+    if obj.type not in GEOMETRY_TYPES:
+        raise InputError(
+            f"the reference '{obj.name}' is a {obj.type.lower()}, not a mesh",
+            "choose a mesh (or a curve, text or metaball with surface geometry) as the reference",
+        )
+    _check_scale(obj)
+    v, f = evaluated_triangles(obj, context.evaluated_depsgraph_get())
+    if len(f) == 0:
+        raise InputError(
+            f"the reference '{obj.name}' has no faces",
+            "give it surface geometry (a curve needs Extrude or Bevel depth; a mesh needs faces, not only edges)",
+        )
+    return v, f
+
+
 def evaluated_triangles(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
     """World-space (V, 3) float64 vertices and (F, 3) int64 triangles of ``obj``'s evaluated mesh."""
     ob_eval = obj.evaluated_get(depsgraph)

@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import bpy
 
-from . import compat, render, results, selection
+from . import compat, reference, render, results, selection
 from . import job as jobmod
-from ._core import InputError, MeshRefineError
+from ._core import InputError, MeshRefineError, folder
 from ._core import runner as core_stages
 from .prefs import get_prefs, worker_config
 from .worker_client import WorkerProcess
@@ -30,6 +30,7 @@ STEP_STAGES = {
     "VIEWS": ["multiview", "masks"],
     "REFINE": ["refine"],
     "TEXTURE": ["texture"],
+    "REFERENCE": ["refine"],  # after Blender renders the reference object's targets (addon/reference.py)
     "ALL": [s for s in core_stages.PIPELINE_ORDER if s not in ("render", "texture")],
 }
 NEEDS_RENDER = {"single", "multiview", "masks"}
@@ -64,7 +65,7 @@ def stages_for(step: str, texture: bool, override: str = "") -> list[str]:
     if override:
         return [s.strip() for s in override.split(",") if s.strip()]
     names = list(STEP_STAGES[step])
-    if step == "ALL" and texture:
+    if step in ("ALL", "REFERENCE") and texture:
         names.append("texture")
     return names
 
@@ -121,6 +122,10 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     if "single" in names and not settings.prompt.strip():
         raise InputError("the prompt is empty", "describe the object you want, e.g. 'a cute mouse'")
     coarse = selection.collect(context, max_faces=int(prefs.max_faces))
+    ref = None
+    if step == "REFERENCE":  # checked before the job folder is made, like the selection
+        selected = [o.name for o in selection.selected_objects(context)]
+        ref = (settings.reference, *selection.reference_triangles(context, settings.reference, selected))
     azimuth = start_azimuth(context, settings)
     root = job_root_for(settings, coarse.base_name)
     job, rep = jobmod.prepare_job_from_arrays(
@@ -144,6 +149,14 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     )
     st = state()
     st.job_path, st.base_name = spec.job_root, spec.base_name
+    if ref is not None:
+        _set_progress("reference", 0, 1, f"rendering the reference {ref[0].name} with Blender")
+        done = reference.prepare(job, *ref, render.RenderOptions(engine=prefs.render_engine), force=force)
+        spec.notes.append(
+            f"targets rendered from {done['object']}" if done["rendered"] else f"targets of {done['object']} reused"
+        )
+        for stage in ("multiview", "masks"):
+            results.load_stage_images(spec.job_root, spec.base_name, stage)
     if any(s in NEEDS_RENDER for s in names) and (
         force or not core_stages.is_up_to_date(job, core_stages.STAGES["render"])
     ):
@@ -188,6 +201,7 @@ class Session:
         self.status = ""  # done | error | cancelled
         self.preview_name = f"{spec.base_name}_refining"
         self.result_object = ""
+        self.previous_result = ""  # the panel's result before this job (Texture prefers it)
         self.log: list[str] = []
         self.stage_results: dict[str, str] = {}
         self.started_at = 0.0
@@ -195,6 +209,7 @@ class Session:
     def start(self) -> None:
         st = state()
         clear_error()
+        self.previous_result = st.result_object
         st.running, st.result_object = True, ""
         self.running = True
         self.started_at = time.monotonic()
@@ -311,9 +326,10 @@ class Session:
         for stage in spec.stages:
             results.load_stage_images(spec.job_root, spec.base_name, stage)
         refined = os.path.join(spec.job_root, "refine", "refined.ply")
+        refine_hash = refine_result_hash(spec.job_root)
         if "refine" in spec.stages:
             self.result_object = results.create_result_object(
-                spec.base_name, spec.collection, refined, spec.norm, spec.job_root
+                spec.base_name, spec.collection, refined, spec.norm, spec.job_root, refine_hash
             )
             if spec.hide_coarse:
                 for name in spec.objects:
@@ -323,15 +339,29 @@ class Session:
             results.push_undo(f"MeshRefine: add {self.result_object}")
         if "texture" in spec.stages:
             glb = os.path.join(spec.job_root, "texture", "textured.glb")
-            target = self.result_object or st.result_object
-            if not target or target not in bpy.data.objects:
+            target = self.result_object or results.find_result_object(
+                spec.job_root, refine_hash, prefer=self.previous_result, exclude=spec.objects
+            )
+            if not target:  # deleted, or showing an earlier refine: one new object
                 target = results.create_result_object(
-                    spec.base_name, spec.collection, refined, spec.norm, spec.job_root
+                    spec.base_name, spec.collection, refined, spec.norm, spec.job_root, refine_hash
                 )
             self.result_object = results.apply_texture(target, glb, spec.norm)
             results.push_undo(f"MeshRefine: texture {self.result_object}")
         if self.result_object:
             st.result_object = self.result_object
+
+
+def refine_result_hash(job_root: str) -> str:
+    """sha256 of the finished refine stage's ``refined.ply`` ("" when there is none): which refine
+    result an object shows (the stage's own hash stays the same when a forced rerun gives new bytes)."""
+    try:
+        rec = folder.JobDir.open(job_root).data.get("stages", {}).get("refine", {})
+    except MeshRefineError:
+        return ""
+    if rec.get("status") != "done":
+        return ""
+    return folder.file_hash(os.path.join(job_root, "refine", "refined.ply")) or ""
 
 
 def tick() -> float | None:

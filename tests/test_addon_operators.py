@@ -263,6 +263,69 @@ def test_refine_chain_result_undo(tmp_path):
     print(f"refine {res['seconds']:.1f} s; texture {res['texture_seconds']:.1f} s")
 
 
+def test_texture_after_refine_textures_the_result_object(tmp_path):
+    """Refine, then Texture without an undo between: the texture goes onto the refine's result object
+    (no second, untextured copy), also when run again or after the user renamed the result; after a
+    new refine whose result was deleted, Texture makes one new object and leaves the old one as it was."""
+    res = _blender(
+        _targets_code(iters=4)
+        + """
+        def results():
+            return sorted(o.name for o in bpy.data.objects if o.get("meshrefine_job"))
+
+        def textured(name):
+            o = bpy.data.objects[name]
+            imgs = [n.image for m in o.data.materials if m for n in m.node_tree.nodes if n.type == "TEX_IMAGE" and n.image]
+            v, _ = bh.mesh_world(name)
+            return {"images": len(imgs), "uv": len(o.data.uv_layers), "lo": v.min(0).tolist(), "hi": v.max(0).tolist(),
+                    "loc": list(o.location)}
+
+        out = {"refine": run(step="REFINE", mode="SYNC")}
+        out["after_refine"] = results()
+        rv, _ = bh.mesh_world("Body_refined")
+        out["refined_lo"], out["refined_hi"] = rv.min(0).tolist(), rv.max(0).tolist()
+        out["texture"] = run(step="TEXTURE", mode="SYNC")
+        out["after_texture"], out["texture_result"] = results(), state.result_object
+        out["tex1"] = textured("Body_refined")
+        out["texture2"] = run(step="TEXTURE", mode="SYNC")
+        out["after_texture2"], out["texture2_result"] = results(), state.result_object
+        bpy.data.objects["Body_refined"].name = "My head"
+        state.result_object = ""  # as after reopening the file: found by its properties, not the name
+        out["texture3"] = run(step="TEXTURE", mode="SYNC")
+        out["after_rename"], out["rename_result"] = results(), state.result_object
+        # a new refine (other iterations), its result deleted: Texture adds one object, not onto 'My head'
+        old = bh.snapshot(["My head"])
+        settings.iterations = 5
+        out["refine2"] = run(step="REFINE", mode="SYNC")
+        out["after_refine2"] = results()
+        bpy.data.objects.remove(bpy.data.objects[state.result_object])
+        out["texture4"] = run(step="TEXTURE", mode="SYNC")
+        out["after_texture4"], out["texture4_result"] = results(), state.result_object
+        out["tex4"] = textured(state.result_object)
+        out["old_unchanged"] = bh.snapshot(["My head"]) == old
+        out["coarse_unchanged"] = bh.snapshot(names) == before
+        emit(out)
+    """,
+        tmp_path,
+        timeout=360,
+    )
+    for key in ("refine", "texture", "texture2", "texture3", "refine2", "texture4"):
+        assert res[key].get("ok") == ["FINISHED"], (key, res[key])
+    assert res["after_refine"] == ["Body_refined"]
+    assert res["after_texture"] == ["Body_refined"] and res["texture_result"] == "Body_refined"  # no .001
+    tex = res["tex1"]
+    assert tex["images"] >= 1 and tex["uv"] >= 1
+    diag = np.linalg.norm(np.array(res["refined_hi"]) - np.array(res["refined_lo"]))
+    assert np.allclose(tex["lo"], res["refined_lo"], atol=0.02 * diag)  # where the refined object was
+    assert np.allclose(tex["hi"], res["refined_hi"], atol=0.02 * diag)
+    assert res["after_texture2"] == ["Body_refined"] and res["texture2_result"] == "Body_refined"
+    assert res["after_rename"] == ["My head"] and res["rename_result"] == "My head"
+    assert res["after_refine2"] == ["Body_refined", "My head"]
+    assert len(res["after_texture4"]) == 2 and "My head" in res["after_texture4"]
+    assert res["texture4_result"] != "My head" and res["tex4"]["images"] >= 1 and res["tex4"]["uv"] >= 1
+    assert res["old_unchanged"] and res["coarse_unchanged"]
+
+
 def test_cancel_and_killed_worker(tmp_path):
     res = _blender(
         """
@@ -384,13 +447,14 @@ def test_panel_draws_in_every_state_and_start_view(tmp_path):
     def disabled(e):
         return any(a.get("enabled") is False for a in e["within"])
 
-    steps = {"PREVIEW", "VIEWS", "REFINE", "TEXTURE", "ALL"}
+    steps = {"PREVIEW", "VIEWS", "REFINE", "TEXTURE", "ALL", "REFERENCE"}
     for state in logs:
         assert {e["props"]["step"] for e in ops(state, "meshrefine.run")} == steps, state
         assert all(disabled(e) == (state == "running") for e in ops(state, "meshrefine.run")), state
         assert bool(ops(state, "meshrefine.cancel")) == (state == "running"), state
         assert bool([e for e in logs[state] if e["call"] == "progress"]) == (state == "running"), state
         assert bool(ops(state, "meshrefine.decimate_copy")) == (state == "error"), state
+        assert [e["args"]["property"] for e in logs[state] if e["call"] == "prop"].count("reference") == 1, state
     bar = [e["args"] for e in logs["running"] if e["call"] == "progress"]
     assert bar == [{"factor": pytest.approx(0.3), "text": "refine: iteration (3/10)"}]
     # the error, word for word, in an alert box, with the Decimate button and its face count beside it
