@@ -59,7 +59,9 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         soft_max=5000,
     )
     texture: BoolProperty(
-        name="Texture", description="Also texture the result from the six colour views (Run all)", default=False
+        name="Texture",
+        description="Also texture the result from the six colour views (Run all, Refine toward reference)",
+        default=False,
     )
     start_view: EnumProperty(
         name="Start view",

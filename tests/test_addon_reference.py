@@ -117,7 +117,19 @@ def test_refine_toward_reference_object(tmp_path):
         bh.select_only([coarse.name])
         settings.reference = cube
         settings.iterations = 2
+        settings.texture = True  # ... and the texture stage from the reference's colour views
+        n_before = len(bpy.data.objects)
         out["other"] = run(step="REFERENCE", mode="SYNC")
+        tex = bpy.data.objects.get(state.result_object)
+        out["other_result"] = state.result_object
+        out["other_new_objects"] = len(bpy.data.objects) - n_before
+        if tex is not None:
+            imgs = [n.image for m in tex.data.materials if m for n in m.node_tree.nodes if n.type == "TEX_IMAGE" and n.image]
+            px = np.empty(imgs[0].size[0] * imgs[0].size[1] * 4, np.float32) if imgs else np.zeros(4)
+            if imgs:
+                imgs[0].pixels.foreach_get(px)
+            out["other_texture"] = {"images": len(imgs), "uv": len(tex.data.uv_layers),
+                                    "mean_rgb": px.reshape(-1, 4)[:, :3].mean(0).tolist()}
         emit(out)
     """.replace("ITERS", "60"),
         tmp_path,
@@ -147,6 +159,10 @@ def test_refine_toward_reference_object(tmp_path):
     assert res["note1"]["object"] == "Detailed" and res["rerun_result"] == "Blob_refined.001"
     # the other reference: its own targets, recorded under its name
     assert res["other"].get("ok") == ["FINISHED"], res["other"]
+    assert res["other_result"] == "Blob_refined.002" and res["other_new_objects"] == 1  # one, textured
+    tex = res["other_texture"]
+    assert tex["images"] == 1 and tex["uv"] >= 1
+    assert 0.2 < min(tex["mean_rgb"]) and max(tex["mean_rgb"]) < 0.95  # the grey of the lit cube, not white
     note = job.data["reference"]
     assert note["object"] == "Boxy" and job.data["stages"]["multiview"]["reference"] == "Boxy"
     assert all(file_hash(job.path(p)) == h for p, h in note["files"].items())
