@@ -54,12 +54,39 @@ def normalised_geometry(vertices: np.ndarray, faces: np.ndarray, norm: dict) -> 
     return jobmod.apply_normalisation(np.asarray(vertices, np.float64), norm), np.asarray(faces, np.int64)
 
 
+def material_signature(obj) -> str:
+    """What of ``obj``'s materials the colour views show, as text: per slot the material's name and
+    viewport colour, its nodes' types, input values and images, and its links. Cheap; edits it does
+    not see (e.g. an image's pixels painted in place) need a forced run."""
+    parts = []
+    for slot in obj.material_slots:
+        m = slot.material
+        if m is None:
+            parts.append("-")
+            continue
+        parts.append(f"{m.name}{tuple(m.diffuse_color)}")
+        nodes = m.node_tree.nodes if m.node_tree else []
+        for node in sorted(nodes, key=lambda n: n.name):
+            parts.append(f"{node.name}:{node.bl_idname}")
+            for sock in node.inputs:
+                v = getattr(sock, "default_value", None)
+                parts.append(repr(tuple(v) if hasattr(v, "__len__") and not isinstance(v, str) else v))
+            img = getattr(node, "image", None)
+            if img is not None:
+                parts.append(f"{img.name}:{img.filepath}:{tuple(img.size)}")
+        for link in m.node_tree.links if m.node_tree else []:
+            parts.append(
+                f"{link.from_node.name}.{link.from_socket.identifier}>{link.to_node.name}.{link.to_socket.identifier}"
+            )
+    return "|".join(parts)
+
+
 def target_key(obj, vertices: np.ndarray, faces: np.ndarray, job: "folder.JobDir", resolution: int) -> str:
     """A hash of everything the targets depend on: the reference's normalised geometry, its name and
-    material names, the rig, the resolution and this module's version."""
+    materials (:func:`material_signature`), the rig, the resolution and this module's version."""
     h = hashlib.sha256()
     h.update(f"{VERSION}|{obj.name}|{resolution}|".encode())
-    h.update("|".join(m.name if m else "" for m in getattr(obj.data, "materials", [])).encode())
+    h.update(material_signature(obj).encode())
     h.update(np.ascontiguousarray(vertices, np.float32).tobytes())
     h.update(np.ascontiguousarray(faces, np.int64).tobytes())
     h.update((folder.file_hash(job.path("cameras.json")) or "").encode())

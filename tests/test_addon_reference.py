@@ -190,6 +190,20 @@ def test_reference_errors(tmp_path):
         out["poll"] = [props._is_geometry(settings, o) for o in (ref, wire, cam)]
         settings.reference = cam  # a script can set what the field's poll hides
         out["camera"] = run(step="REFERENCE", mode="SYNC")
+        # the targets' key sees material edits (the colour views would change)
+        from addon import reference
+        sig = [reference.material_signature(ref)]
+        mat = bpy.data.materials.new("Paint")
+        if bpy.app.version < (5, 0, 0):
+            mat.use_nodes = True
+        ref.data.materials.append(mat)
+        sig.append(reference.material_signature(ref))
+        mat.diffuse_color = (1.0, 0.0, 0.0, 1.0)
+        sig.append(reference.material_signature(ref))
+        bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+        bsdf.inputs["Base Color"].default_value = (0.0, 1.0, 0.0, 1.0)
+        sig.append(reference.material_signature(ref))
+        out["signatures_differ"] = len(set(sig)) == len(sig)
         import os
         out["job_dirs"] = sorted(os.listdir(JOBS)) if os.path.isdir(JOBS) else []
         emit(out)
@@ -208,3 +222,4 @@ def test_reference_errors(tmp_path):
         assert r["hint"] and "Traceback" not in r["raised"], (case, r)
     assert res["job_dirs"] == []  # refused before a job folder is made
     assert res["poll"] == [True, True, False]  # the field offers geometry objects only
+    assert res["signatures_differ"]
