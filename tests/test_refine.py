@@ -237,7 +237,11 @@ def test_refine_stage_writes_outputs(tmp_path, case):
         write_mask_png(job.path(f"multiview/mask_{i:02d}.png"), m[i].numpy())
     events = []
     ctx.progress = events.append
+    from meshrefine_core.stages import refine as refine_stage
+
+    ready = refine_stage.kernels_ready()  # False only when some CPU kernel is not yet in numba's cache
     info = run_refine_stage(ctx)
+    assert (events[0].message == refine_stage.COMPILING) == (not ready)
     out = trimesh.load(job.path("refine/refined.ply"), process=False, force="mesh")
     assert len(out.faces) == info["faces"] and out.is_watertight
     world = trimesh.load(job.path("refine/refined_world.ply"), process=False, force="mesh")
@@ -278,3 +282,27 @@ def test_a_cropped_render_is_the_window_of_the_full_render():
     cos = torch.nn.functional.cosine_similarity(v.grad.reshape(1, -1), g_full.reshape(1, -1))
     off = ((v.grad - g_full).abs() > 0.05 * float(g_full.abs().max())).any(1)
     assert float(cos) > 0.99 and off.float().mean() < 0.02  # only the flipped pixels' vertices differ
+
+
+def test_refine_stage_says_when_it_compiles(tmp_path, case, monkeypatch):
+    """The first refinement after an install compiles the CPU kernels for 1-2 minutes: its first
+    progress event says so (and how to do it ahead: ``meshrefine warmup``)."""
+    from meshrefine_core.job.images import write_mask_png, write_normal_png
+    from meshrefine_core.job.runner import StageContext
+    from meshrefine_core.mesh import backend
+    from meshrefine_core.stages import refine as refine_stage
+    from meshrefine_core.stages.prepare import prepare_job
+
+    vc, fc = case["coarse"]
+    job, _ = prepare_job(tmp_path / "job", trimesh.Trimesh(vc, fc, process=False))
+    n, m = render_targets(vc, fc, CameraRig.load(job.path("cameras.json")), 64)
+    for i in range(6):
+        write_normal_png(job.path(f"multiview/normal_{i:02d}.png"), n[i].numpy(), m[i].numpy())
+        write_mask_png(job.path(f"multiview/mask_{i:02d}.png"), m[i].numpy())
+    state = backend.kernel_cache_state()
+    assert state["kernels"] >= 20 and state["cached"] is not None  # numba's cache index is readable
+    monkeypatch.setattr(backend, "kernel_cache_state", lambda: dict(state, cached=state["kernels"] - 1))
+    events = []
+    ctx = StageContext(job=job, stage="refine", params={"iters": 1}, globals=job.params, progress=events.append)
+    refine_stage.run(ctx)
+    assert events[0].message == refine_stage.COMPILING and "meshrefine warmup" in events[0].message
