@@ -11,6 +11,7 @@ Subcommands (``meshrefine COMMAND --help`` explains each):
   models       the model registry: list, download, path
   eval         CLIP similarity of a job's result to its prompt, and stage timings
   train        render training data and train the multi-view ControlNet
+  warmup       compile the CPU kernels now (once per install), so the first refinement does not
 """
 
 from __future__ import annotations

@@ -191,7 +191,7 @@ def blender_command(opts: RenderDataOptions) -> list[str]:
         if importlib.util.find_spec("bpy") is None:
             raise MeshRefineError(
                 "no Blender to render with: this Python has no bpy module",
-                "pip install bpy==5.0.1 (Python 3.11), or pass --blender PATH / --python PATH "
+                "pip install bpy==5.0.1 (Python 3.11) or bpy==5.2.3 (Python 3.13), or pass --blender PATH / --python PATH "
                 f"(or set {ENV_BLENDER} / {ENV_BPY_PYTHON})",
             )
         python = sys.executable
