@@ -114,13 +114,38 @@ def reference_triangles(context, obj, coarse_objects=()) -> tuple[np.ndarray, np
             "choose a mesh (or a curve, text or metaball with surface geometry) as the reference",
         )
     _check_scale(obj)
-    v, f = evaluated_triangles(obj, context.evaluated_depsgraph_get())
+    depsgraph = context.evaluated_depsgraph_get()
+    if not enabled_in_view_layer(obj, context.view_layer) or not obj.evaluated_get(depsgraph).is_evaluated:
+        raise InputError(
+            f"the reference '{obj.name}' is not part of this view layer (disabled in viewports, its "
+            "collection excluded, or in another scene)",
+            "enable it in viewports (the screen icon in the Outliner) in this scene; it may stay hidden (H)",
+        )
+    v, f = evaluated_triangles(obj, depsgraph)
     if len(f) == 0:
         raise InputError(
             f"the reference '{obj.name}' has no faces",
             "give it surface geometry (a curve needs Extrude or Bevel depth; a mesh needs faces, not only edges)",
         )
     return v, f
+
+
+def enabled_in_view_layer(obj, view_layer) -> bool:
+    """Whether the depsgraph evaluates ``obj`` (modifiers applied): it is not disabled in viewports
+    and one of its collections is reached from the view layer without an excluded or disabled one.
+
+    Hidden (H, the eye) is fine. A disabled object's ``to_mesh`` is its bare mesh, without its
+    modifiers, and ``is_evaluated`` is not a reliable sign of it (a stale copy can be left over).
+    """
+    if obj.hide_viewport:
+        return False
+
+    def reaches(lc) -> bool:
+        if lc.exclude or getattr(lc.collection, "hide_viewport", False):
+            return False
+        return obj.name in lc.collection.objects or any(reaches(c) for c in lc.children)
+
+    return reaches(view_layer.layer_collection)
 
 
 def evaluated_triangles(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:

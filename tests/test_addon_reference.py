@@ -180,6 +180,24 @@ def test_reference_errors(tmp_path):
         bh.select_only([coarse.name, ref.name])
         out["selected"] = run(step="REFERENCE", mode="SYNC")
         bh.select_only([coarse.name])
+        settings.iterations = 1  # should a refusal fail, the run ends soon
+        ref.hide_viewport = True  # not evaluated: its modifiers would be missing
+        out["disabled"] = run(step="REFERENCE", mode="SYNC")
+        ref.hide_viewport = False
+        coll = bpy.data.collections.new("Refs"); bpy.context.scene.collection.children.link(coll)
+        for c in list(ref.users_collection):
+            c.objects.unlink(ref)
+        coll.objects.link(ref)
+        bpy.context.view_layer.layer_collection.children["Refs"].exclude = True
+        out["excluded"] = run(step="REFERENCE", mode="SYNC")
+        bpy.context.view_layer.layer_collection.children["Refs"].exclude = False
+        coll.hide_viewport = True
+        out["coll_disabled"] = run(step="REFERENCE", mode="SYNC")
+        coll.hide_viewport = False
+        ref.hide_set(True)  # hidden (H) is fine: still evaluated
+        out["hidden_ok"] = len(selection.reference_triangles(bpy.context, ref)[1])
+        out["full"] = len(selection.evaluated_triangles(ref, bpy.context.evaluated_depsgraph_get())[1])
+        ref.hide_set(False)
         me = bpy.data.meshes.new("edges"); me.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1), (1, 2)], [])
         wire = bpy.data.objects.new("Wire", me); bpy.context.scene.collection.objects.link(wire)
         settings.reference = wire
@@ -215,6 +233,9 @@ def test_reference_errors(tmp_path):
         "selected": "is one of the selected coarse objects",
         "no_faces": "has no faces",
         "camera": "is a camera, not a mesh",
+        "disabled": "is not part of this view layer",
+        "excluded": "is not part of this view layer",
+        "coll_disabled": "is not part of this view layer",
     }
     for case, text in expect.items():
         r = res[case]
@@ -223,3 +244,4 @@ def test_reference_errors(tmp_path):
     assert res["job_dirs"] == []  # refused before a job folder is made
     assert res["poll"] == [True, True, False]  # the field offers geometry objects only
     assert res["signatures_differ"]
+    assert res["hidden_ok"] == res["full"] > 48 * 24 * 2  # the Subdivision modifier applied
