@@ -18,7 +18,8 @@ selection toward it — the add-on's counterpart of the CLI's offline demo (``me
 job.json records where the targets came from (``reference``: object name, a key of what was
 rendered, the files' hashes) and the stages are marked done with ``producer="blender-reference"``.
 A rerun with the same key and unchanged files reuses them; anything else renders again, so targets
-of another reference are never used.
+of another reference are never used. Generated views (stage 2) found in multiview/ are copied to
+``multiview_generated/`` before they are replaced.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from ._core import cameras, folder, images, png, runner
 
 PRODUCER = "blender-reference"
 RECORD = "reference"  # job.json key of the note
+KEPT_FOLDER = "multiview_generated"  # where generated views are kept before the reference replaces them
 #: bump when what is rendered changes (invalidates the recorded key)
 VERSION = "1"
 #: Cycles samples of the colour views: datagen's 16 take ~10 s for six 256² views on two cores; 8
@@ -118,8 +120,50 @@ def write_targets(
     colour: "datagen.DatagenOptions | None" = None,
 ) -> dict:
     """Render the normalised reference into multiview/ (normals, masks, colour) and mark the
-    ``multiview`` and ``masks`` stages done; returns job.json's note."""
+    ``multiview`` and ``masks`` stages done; returns job.json's note.
+
+    Generated views already there are kept first (:func:`keep_generated`); while the files are
+    rewritten both stages are recorded as not done, so a failure half-way never leaves a mix of
+    old and new targets marked done.
+    """
     t0 = time.perf_counter()
+    kept = keep_generated(job)
+    for stage in ("multiview", "masks"):
+        job.set_stage(stage, status="running", hash=None, producer=PRODUCER, started=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    try:
+        note = _render_into(job, obj, vertices, faces, key, options, colour)
+    except BaseException as e:
+        for stage in ("multiview", "masks"):
+            job.set_stage(stage, status="failed", hash=None, error=f"reference render: {type(e).__name__}: {e}")
+        raise
+    note.update(seconds=round(time.perf_counter() - t0, 3), kept_generated=kept)
+    with job.edit() as d:
+        d[RECORD] = note
+    for stage in ("multiview", "masks"):
+        runner.mark_done(job, stage, producer=PRODUCER, seconds=note["seconds"])
+        job.set_stage(stage, reference=obj.name, error=None)
+    return note
+
+
+def keep_generated(job: "folder.JobDir") -> str:
+    """Copy stage 2's views made by another producer (Wonder3D, given targets) from multiview/ to
+    ``multiview_generated/`` before the reference's renders replace them; returns that folder ("" if
+    there was nothing to keep). Generated views take minutes on a GPU: they are never just lost."""
+    rec = job.data.get("stages", {}).get("multiview", {})
+    if rec.get("status") != "done" or rec.get("producer") == PRODUCER:
+        return ""
+    files = [p for p in TARGET_FILES if job.path(p).is_file()]
+    if not files:
+        return ""
+    dst = job.path(KEPT_FOLDER)
+    dst.mkdir(parents=True, exist_ok=True)
+    for p in files:
+        shutil.copy2(job.path(p), dst / Path(p).name)
+    return KEPT_FOLDER
+
+
+def _render_into(job, obj, vertices, faces, key, options, colour) -> dict:
+    """Write the 18 target files; returns the note without timing."""
     rig = cameras.CameraRig.load(job.path("cameras.json"))
     res = int(options.view_resolution)
     views = render.render_views(vertices, faces, rig, res, options.engine, options.normals)
@@ -132,22 +176,14 @@ def write_targets(
     colour = colour or datagen.DatagenOptions(samples=COLOUR_SAMPLES)
     colour.resolution = res
     render_colour(obj, job.data["normalisation"], rig, out, colour)
-    seconds = round(time.perf_counter() - t0, 3)
-    note = {
+    return {
         "object": obj.name,
         "key": key,
         "vertices": int(len(vertices)),
         "faces": int(len(faces)),
         "coverage": [round(float(m.mean()), 4) for m in views["mask"]],
         "files": {p: folder.file_hash(job.path(p)) for p in TARGET_FILES},
-        "seconds": seconds,
     }
-    with job.edit() as d:
-        d[RECORD] = note
-    for stage in ("multiview", "masks"):
-        runner.mark_done(job, stage, producer=PRODUCER, seconds=seconds)
-        job.set_stage(stage, reference=obj.name)
-    return note
 
 
 def render_colour(obj, norm: dict, rig: "cameras.CameraRig", out_dir: Path, opts: "datagen.DatagenOptions") -> None:

@@ -69,8 +69,28 @@ def test_refine_toward_reference_object(tmp_path):
         before = bh.snapshot(names)
         settings.reference = ref
         settings.iterations = ITERS
+        # the job already holds stage-2 views (here: the coarse's own renders as a stand-in)
+        c = selection.collect(bpy.context)
+        pre, _ = J.prepare_job_from_arrays(session.job_root_for(settings, c.base_name), c.vertices, c.faces,
+                                           session.job_params(settings, prefs), 0.0)
+        from meshrefine_core.job import images, png
+        from meshrefine_core.job.folder import view_file, file_hash
+        from meshrefine_core.job.runner import mark_done
+        own = render.render_views(*__import__("meshrefine_core.mesh.ply", fromlist=["x"]).read_ply(pre.path("coarse.ply")),
+                                  CameraRig.load(pre.path("cameras.json")), 256)
+        for i in range(6):
+            rgba = images.encode_normals(own["normals"][i], own["mask"][i])
+            png.write_png(pre.path("multiview/" + view_file("normal", i)), rgba)
+            png.write_png(pre.path("multiview/" + view_file("rgb", i)), rgba[..., :3])
+            png.write_png(pre.path("multiview/" + view_file("mask", i)), rgba[..., 3])
+        mark_done(pre, "multiview", producer="test")
+        mark_done(pre, "masks", producer="test")
+        generated = {n: file_hash(pre.path("multiview/" + n)) for n in os.listdir(pre.path("multiview"))}
         t0 = time.monotonic()
         out = {"run": run(step="REFERENCE", mode="SYNC")}
+        kept = pre.path("multiview_generated")
+        out["kept"] = sorted(generated) == sorted(os.listdir(kept)) and all(
+            file_hash(kept / n) == h for n, h in generated.items())
         out["seconds"] = time.monotonic() - t0
         out.update(status=state.status, result=state.result_object, job=state.job_path,
                    unchanged=bh.snapshot(names) == before,
@@ -104,12 +124,15 @@ def test_refine_toward_reference_object(tmp_path):
         out["refine1"] = job.data["stages"]["refine"]["finished"]
         time.sleep(1.1)  # job.json's 'finished' stamps have one-second resolution
         t0 = time.monotonic()
-        out["rerun"] = run(step="REFERENCE", mode="SYNC")
+        out["rerun"] = run(step="REFERENCE", mode="ASYNC")  # the panel's way: a timer applies the results
+        while session.is_running():
+            session.tick()
+            time.sleep(0.05)
         out["rerun_seconds"] = time.monotonic() - t0
         job.reload()
         out["rerun_same_files"] = stamps() == stamps1 and job.data["reference"] == out["note1"]
         out["refine2"] = job.data["stages"]["refine"]["finished"]
-        out["rerun_result"] = state.result_object
+        out["rerun_result"], out["rerun_status"] = state.result_object, state.status
         # another reference: the targets are rendered again, never the old ones used
         bpy.ops.mesh.primitive_cube_add(size=0.9, location=(1.0, 2.0, 0.5))
         cube = bpy.context.active_object
@@ -137,6 +160,7 @@ def test_refine_toward_reference_object(tmp_path):
     assert res["run"].get("ok") == ["FINISHED"], res["run"]
     assert res["status"] == "done" and res["result"] == "Blob_refined" and res["result_job"] == res["job"]
     assert res["unchanged"]  # the coarse object and the reference, byte for byte
+    assert res["kept"]  # the views already there were copied to multiview_generated/ first
     assert "Blob_refined" in res["objects"] and "Blob_refining" not in res["objects"]
     assert "MR Blob normals" in res["images"] and "MR Blob masks" in res["images"]
     c, r = res["metrics"]["coarse"], res["metrics"]["result"]
@@ -157,6 +181,7 @@ def test_refine_toward_reference_object(tmp_path):
     assert res["rerun"].get("ok") == ["FINISHED"], res["rerun"]
     assert res["rerun_same_files"] and res["refine2"] == res["refine1"], res
     assert res["note1"]["object"] == "Detailed" and res["rerun_result"] == "Blob_refined.001"
+    assert res["note1"]["kept_generated"] == "multiview_generated" and res["rerun_status"] == "done"
     # the other reference: its own targets, recorded under its name
     assert res["other"].get("ok") == ["FINISHED"], res["other"]
     assert res["other_result"] == "Blob_refined.002" and res["other_new_objects"] == 1  # one, textured
