@@ -6,9 +6,10 @@ renders become the ``multiview`` and ``masks`` stages' outputs. Stage 3 then ref
 selection toward it — the add-on's counterpart of the CLI's offline demo (``meshrefine demo``).
 
 - Geometry: the reference's evaluated world-space triangles (``selection.reference_triangles``,
-  the coarse selection's depsgraph path, called by ``session.begin`` before the job is made), mapped into the job's normalised frame with the *coarse*
-  job's normalisation (job.json ``normalisation``), so the reference is seen where and as large as
-  it stands beside the coarse mesh.
+  the coarse selection's depsgraph path, called by ``session.begin`` before the job is made),
+  mapped into the job's normalised frame with the *coarse* job's normalisation (job.json
+  ``normalisation``), so the reference is seen where and as large as it stands beside the coarse
+  mesh.
 - Normals and masks: ``render.render_views`` in the job's rig at the multi-view resolution,
   encoded with the core's encoders (``images.encode_normals``, ``png.write_png``).
 - Colour (``rgb_XX.png``, for the texture stage): datagen's colour render (white world, key sun,

@@ -150,13 +150,7 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     st = state()
     st.job_path, st.base_name = spec.job_root, spec.base_name
     if ref is not None:
-        _set_progress("reference", 0, 1, f"rendering the reference {ref[0].name} with Blender")
-        done = reference.prepare(job, *ref, render.RenderOptions(engine=prefs.render_engine), force=force)
-        spec.notes.append(
-            f"targets rendered from {done['object']}" if done["rendered"] else f"targets of {done['object']} reused"
-        )
-        for stage in ("multiview", "masks"):
-            results.load_stage_images(spec.job_root, spec.base_name, stage)
+        reference_targets(job, spec, ref, render.RenderOptions(engine=prefs.render_engine))
     if any(s in NEEDS_RENDER for s in names) and (
         force or not core_stages.is_up_to_date(job, core_stages.STAGES["render"])
     ):
@@ -167,6 +161,17 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     ACTIVE = session
     session.start()
     return session
+
+
+def reference_targets(job, spec: JobSpec, ref: tuple, options: "render.RenderOptions") -> None:
+    """ "Refine toward reference": the reference's renders as the multiview/masks targets (rendered,
+    or reused when current: addon/reference.py), shown as the job's normals/colour/masks images."""
+    obj, vertices, faces = ref
+    _set_progress("reference", 0, 1, f"rendering the reference {obj.name} with Blender")
+    done = reference.prepare(job, obj, vertices, faces, options, force=spec.force)
+    spec.notes.append(f"targets of the reference {done['object']} {'rendered' if done['rendered'] else 'reused'}")
+    for stage in ("multiview", "masks"):
+        results.load_stage_images(spec.job_root, spec.base_name, stage)
 
 
 def _set_progress(stage: str, step: int, total: int, message: str) -> None:
