@@ -1,5 +1,6 @@
 """``meshrefine bench refine``: a mesh that cannot be benchmarked is a failed row with its reason, the
-others still run, and --json is always written."""
+others still run, and --json is always written; --perturb KIND[,KIND...] and --perturb-seed reach the
+targets and the rows."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import json
 import pytest
 import trimesh
 
+from meshrefine_core.cli import build_parser
 from meshrefine_core.cli import main as cli_main
 from meshrefine_core.cli.bench.refine import bench_refine
 
@@ -22,7 +24,15 @@ def meshes(tmp_path):
 
 def test_bad_meshes_are_failed_rows_and_the_good_one_runs(meshes, tmp_path):
     out, lines = tmp_path / "bench.json", []
-    rows = bench_refine(list(meshes.values()), iters=3, json_path=out, log=lines.append, samples=5000)
+    rows = bench_refine(
+        list(meshes.values()),
+        iters=3,
+        json_path=out,
+        log=lines.append,
+        samples=5000,
+        perturb="mask-blob,warp",
+        perturb_seed=2,
+    )
     assert json.loads(out.read_text()) == json.loads(json.dumps(rows))
     assert [r["mesh"] for r in rows] == ["tiny", "garbage", "good"]
     tiny, garbage, good = rows
@@ -31,6 +41,14 @@ def test_bad_meshes_are_failed_rows_and_the_good_one_runs(meshes, tmp_path):
     assert good["error"] is None and good["iters"] == 3 and good["faces_in"] == 500
     assert 0 < good["refined"]["chamfer"] < 5 and good["refined"]["faces"] > 0
     assert any(line.startswith("tiny            FAILED: the mesh has 80 faces") for line in lines)
+    # the perturbation: kinds in application order, the seed, each fault's views and areas (no pixel masks)
+    assert all(r["perturbed"] and r["perturb"]["kinds"] == ["warp", "mask-blob"] for r in rows)
+    assert all(r["perturb"]["seed"] == 2 for r in rows)
+    warp, blob = good["perturb"]["faults"]
+    assert warp["kind"] == "warp" and warp["views"] == [1, 2, 3, 4, 5] and len(warp["max_px"]) == 5
+    assert blob["kind"] == "mask-blob" and 1 <= len(blob["views"]) <= 2
+    assert all(0.025 <= a <= 0.085 for a in blob["areas"]) and set(blob) == {"kind", "views", "areas"}
+    assert any(line.startswith("good: perturbed targets, warp (1: ") for line in lines)
 
 
 def test_cli_reports_failures_without_a_traceback_and_writes_the_json(meshes, tmp_path, capsys):
@@ -52,3 +70,32 @@ def test_cli_reports_failures_without_a_traceback_and_writes_the_json(meshes, tm
     err = capsys.readouterr().err
     assert code == 1 and "2 of 2 meshes failed: tiny, garbage" in err and "Traceback" not in err
     assert [r["mesh"] for r in json.loads(out.read_text())] == ["tiny", "garbage"]
+
+
+def test_perturb_arguments():
+    parse = build_parser().parse_args
+    assert parse(["bench", "refine"]).perturb is None
+    old = parse(["bench", "refine", "--perturb", "--iters", "5"])
+    assert old.perturb == "rotate,noise" and old.perturb_seed == 0 and old.iters == 5  # the old flag, bare
+    new = parse(["bench", "refine", "a.obj", "--perturb", "warp,mask-drop", "--perturb-seed", "7"])
+    assert new.perturb == "warp,mask-drop" and new.perturb_seed == 7 and new.meshes == ["a.obj"]
+
+
+def test_cli_refuses_bad_kinds_before_any_mesh_runs(meshes, tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    code = cli_main(["bench", "refine", str(meshes["good"]), "--perturb", "warp,blur", "--json", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "unknown perturbation kind(s): blur" in err and "Traceback" not in err
+    assert "warp, rotate, noise, mask-drop, mask-blob or all" in err and not out.exists()
+
+
+def test_cli_records_the_kinds_and_seed(meshes, tmp_path):
+    out = tmp_path / "bench.json"
+    argv = ["bench", "refine", str(meshes["tiny"]), "--perturb", "all", "--perturb-seed", "5", "--json", str(out)]
+    assert cli_main([*argv, "--device", "cpu"]) == 1  # the tiny mesh fails: its row still records the perturbation
+    (row,) = json.loads(out.read_text())
+    assert row["perturb"] == {
+        "kinds": ["warp", "rotate", "noise", "mask-drop", "mask-blob"],
+        "seed": 5,
+        "faults": [],
+    }

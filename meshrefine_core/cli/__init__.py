@@ -249,9 +249,14 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--coarse", default="decimate", choices=["decimate", "hull"])
     br.add_argument(
         "--perturb",
-        action="store_true",
-        help="targets made inconsistent: each view's normals rotated 5-10 degrees, 10%% noise pixels",
+        nargs="?",
+        const="rotate,noise",
+        default=None,
+        metavar="KIND[,KIND...]",
+        help="faulty targets, as generated views have: warp, rotate, noise, mask-drop, mask-blob or all "
+        "(comma-separated, applied in that order; docs/refine.md); the bare flag is rotate,noise",
     )
+    br.add_argument("--perturb-seed", type=int, default=0, metavar="N", help="seed of the perturbations (default 0)")
     br.add_argument("--json", default=None, help="write results as JSON here")
     br.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_refine"))
     bt = bsub.add_parser("render", parents=[common], help="rasteriser speed")

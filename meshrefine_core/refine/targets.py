@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -12,6 +12,7 @@ import torch.nn.functional as tf
 
 from ..job.cameras import N_VIEWS
 from ..job.errors import InputError, JobDirError
+from .perturb import Fault, NoiseParams, PerturbParams, RotateParams, perturb
 
 
 @dataclass
@@ -96,26 +97,15 @@ class RefineTargets:
     def perturbed(
         self, seed: int = 0, rotation_deg: tuple[float, float] = (5.0, 10.0), noise_fraction: float = 0.1
     ) -> "RefineTargets":
-        """Inconsistent targets for robustness checks: each view's normals rotated by a random
-        angle in ``rotation_deg`` about a random axis, and ``noise_fraction`` of its foreground
-        pixels replaced by random unit normals."""
-        g = torch.Generator().manual_seed(seed)
-        out = self.normals.clone().cpu()
-        for i in range(N_VIEWS):
-            axis = tf.normalize(torch.randn(3, generator=g), dim=0)
-            lo, hi = rotation_deg
-            ang = math.radians(lo + (hi - lo) * float(torch.rand(1, generator=g)))
-            out[i] = out[i] @ _rotation(axis, ang).T
-            h, w = out.shape[1:3]
-            noisy = torch.rand(h, w, generator=g) < noise_fraction
-            rnd = tf.normalize(torch.randn(h, w, 3, generator=g), dim=-1)
-            rnd[..., 2] = rnd[..., 2].abs()
-            out[i][noisy] = rnd[noisy]
-        return RefineTargets(out.to(self.normals.device), self.masks.clone())
+        """Inconsistent targets for robustness checks: each view's normals rotated by a random angle in
+        ``rotation_deg`` about a random axis, and ``noise_fraction`` of its pixels replaced by random unit
+        normals facing its camera (``perturb.rotate`` then ``perturb.noise``; :meth:`with_faults` for the others)."""
+        params = PerturbParams(rotate=RotateParams(degrees=rotation_deg), noise=NoiseParams(fraction=noise_fraction))
+        return self.with_faults(("rotate", "noise"), seed, params)[0]
 
-
-def _rotation(axis: torch.Tensor, angle: float) -> torch.Tensor:
-    """Rodrigues' rotation matrix."""
-    x, y, z = axis.tolist()
-    k = torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return torch.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+    def with_faults(
+        self, kinds: str | Sequence[str] = ("rotate", "noise"), seed: int = 0, params: PerturbParams | None = None
+    ) -> tuple["RefineTargets", tuple[Fault, ...]]:
+        """These targets with the faults of generated views (``perturb.KINDS``, or ``"all"``) and what was done."""
+        out = perturb(self.normals, self.masks, kinds, seed, params)
+        return RefineTargets(out.normals, out.masks), out.faults

@@ -18,6 +18,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         json_path=args.json,
         device=resolve_device(args.device),
         perturb=args.perturb,
+        perturb_seed=args.perturb_seed,
     )
     failed = [r["mesh"] for r in rows if r.get("error")]
     if failed:

@@ -9,6 +9,11 @@ surface samples of each mesh: Chamfer-L1 (mean of the two directional mean neare
 distances), normal consistency (mean |n·n'| at nearest neighbours, both directions), F-score at
 τ = 0.01 and 0.005, distances ×100 (percent of the diagonal), share of refined samples whose
 normal opposes the nearest ground-truth normal, watertight, self-intersecting face pairs.
+
+``perturb`` (``--perturb KIND[,KIND...]``, ``--perturb-seed N``) gives the refinement faulty targets
+instead (``meshrefine_core/refine/perturb.py``: warp, rotate, noise, mask-drop, mask-blob, all; the
+kinds' parameters in docs/refine.md); the coarse input is still made from the clean ground truth and
+its masks. Each row records the kinds, the seed and every fault's views and areas.
 """
 
 from __future__ import annotations
@@ -135,11 +140,15 @@ def bench_one(
     coarse: str = "decimate",
     params=None,
     device: str = "cpu",
-    perturb: bool = False,
+    perturb: bool | str | Sequence[str] | None = False,
     log: Callable[[str], None] | None = None,
     samples: int = 100_000,
+    perturb_seed: int = 0,
 ) -> dict:
-    """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row."""
+    """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row.
+
+    ``perturb``: the perturbation kinds (``"warp,mask-drop"``, a list, ``"all"``; True: rotate and
+    noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``."""
     from ...refine import RefineParams, RefineTargets, refine_mesh, render_targets
 
     name = Path(path).stem
@@ -147,8 +156,11 @@ def bench_one(
     rig = CameraRig.fit(v_gt)
     normals, masks = render_targets(v_gt, f_gt, rig, 256, device)
     targets = RefineTargets(normals, masks)
-    if perturb:
-        targets = targets.perturbed(seed=0)
+    kinds, faults = perturb_kinds(perturb), ()
+    if kinds:
+        targets, faults = targets.with_faults(kinds, perturb_seed)
+        if log:
+            log(f"{name}: perturbed targets, " + format_faults(faults))
     if coarse == "decimate":
         v_c, f_c = decimate_coarse(v_gt, f_gt)
     elif coarse == "hull":
@@ -171,7 +183,8 @@ def bench_one(
         "faces_in": int(len(f_c)),
         "faces_out": int(len(f_r)),
         "coarse_kind": coarse,
-        "perturbed": bool(perturb),
+        "perturbed": bool(kinds),
+        "perturb": perturb_record(kinds, perturb_seed, faults),
         "device": device,
         "threads": torch.get_num_threads(),
     }
@@ -180,13 +193,46 @@ def bench_one(
     return row
 
 
+def perturb_kinds(perturb: bool | str | Sequence[str] | None) -> tuple[str, ...]:
+    """The kinds ``perturb`` names, in application order (True: rotate and noise); bad names are an InputError."""
+    from ...refine.perturb import DEFAULT_KINDS, parse_kinds
+
+    if perturb is True:
+        return DEFAULT_KINDS
+    return parse_kinds(perturb or None)
+
+
+def perturb_record(kinds: Sequence[str], seed: int, faults=()) -> dict | None:
+    """The JSON rows' ``perturb``: kinds, seed and each fault's summary (views, areas, numbers; no pixels)."""
+    if not kinds:
+        return None
+    return {"kinds": list(kinds), "seed": int(seed), "faults": [f.summary() for f in faults]}
+
+
+def format_faults(faults) -> str:
+    """One line: each fault's kind, views and areas in percent of the mask."""
+    parts = []
+    for f in faults:
+        areas = ", ".join(f"{v}: {100 * a:.1f}%" for v, a in zip(f.views, f.areas))
+        parts.append(f"{f.kind} ({areas})")
+    return "; ".join(parts)
+
+
 HEADER = (
     f"{'mesh':<15} {'':>7} {'chamfer':>8} {'NC':>6} {'F@1%':>6} {'F@.5%':>6} {'flip%':>6} {'wt':>3} "
     f"{'self-x':>6} {'faces':>7} {'sec':>7} {'it/s':>6}"
 )
 
 
-def failed_row(path: str | Path, error: BaseException, iters: int, coarse: str, perturb: bool, device: str) -> dict:
+def failed_row(
+    path: str | Path,
+    error: BaseException,
+    iters: int,
+    coarse: str,
+    perturb: bool | str | Sequence[str] | None,
+    device: str,
+    perturb_seed: int = 0,
+) -> dict:
     """The JSON row of a mesh the benchmark could not run: what went wrong instead of the metrics."""
     if isinstance(error, MeshRefineError):
         reason = f"{error.message} ({error.hint})" if error.hint else error.message
@@ -198,7 +244,8 @@ def failed_row(path: str | Path, error: BaseException, iters: int, coarse: str, 
         "error": reason,
         "iters": int(iters),
         "coarse_kind": coarse,
-        "perturbed": bool(perturb),
+        "perturbed": bool(perturb_kinds(perturb)),
+        "perturb": perturb_record(perturb_kinds(perturb), perturb_seed),
         "device": device,
     }
 
@@ -225,24 +272,30 @@ def bench_refine(
     json_path: str | Path | None = None,
     params=None,
     device: str = "cpu",
-    perturb: bool = False,
+    perturb: bool | str | Sequence[str] | None = False,
     log: Callable[[str], None] = print,
     samples: int = 100_000,
+    perturb_seed: int = 0,
 ) -> list[dict]:
     """Benchmark refinement on ``meshes`` (default the shared meshes); prints a table, returns the rows.
 
     A mesh that cannot be benchmarked (not a mesh, too few faces, an error in the run) gives a row with
-    its ``error`` and the others still run; the JSON is rewritten after every mesh, so it always exists."""
+    its ``error`` and the others still run; the JSON is rewritten after every mesh, so it always exists.
+    Bad ``perturb`` kinds or seed are an InputError before any mesh runs (see :func:`bench_one`)."""
     from ...job.folder import atomic_write_text
+    from ...refine.perturb import kind_seed
 
+    kinds = perturb_kinds(perturb)
+    if kinds:
+        kind_seed(perturb_seed, kinds[0])  # checks the seed
     paths = [Path(m) for m in meshes] if meshes else default_meshes()
     log(HEADER)
     rows: list[dict] = []
     for pth in paths:
         try:
-            rows.append(bench_one(pth, iters, coarse, params, device, perturb, log, samples))
+            rows.append(bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed))
         except Exception as e:  # noqa: BLE001 - one bad mesh is a failed row, not the end of the benchmark
-            rows.append(failed_row(pth, e, iters, coarse, perturb, device))
+            rows.append(failed_row(pth, e, iters, coarse, kinds, device, perturb_seed))
             log(format_row(rows[-1]))
         if json_path:
             atomic_write_text(
@@ -265,6 +318,7 @@ JSON_KEYS = (
     "faces_out",
     "coarse_kind",
     "perturbed",
+    "perturb",
     "device",
     "threads",
 )
