@@ -11,7 +11,9 @@ import trimesh
 
 from meshrefine_core.cli import build_parser
 from meshrefine_core.cli import main as cli_main
-from meshrefine_core.cli.bench.refine import bench_refine
+from meshrefine_core.cli.bench.refine import bench_refine, perturb_kinds
+from meshrefine_core.job.errors import InputError
+from meshrefine_core.refine import PERTURB_KINDS
 
 
 @pytest.fixture
@@ -48,7 +50,7 @@ def test_bad_meshes_are_failed_rows_and_the_good_one_runs(meshes, tmp_path):
     assert warp["kind"] == "warp" and warp["views"] == [1, 2, 3, 4, 5] and len(warp["max_px"]) == 5
     assert blob["kind"] == "mask-blob" and 1 <= len(blob["views"]) <= 2
     assert all(0.025 <= a <= 0.085 for a in blob["areas"]) and set(blob) == {"kind", "views", "areas"}
-    assert any(line.startswith("good: perturbed targets, warp (1: ") for line in lines)
+    assert any(line.startswith("good: perturbed targets, warp (views 1,2,3,4,5, area ") for line in lines)
 
 
 def test_cli_reports_failures_without_a_traceback_and_writes_the_json(meshes, tmp_path, capsys):
@@ -87,6 +89,15 @@ def test_cli_refuses_bad_kinds_before_any_mesh_runs(meshes, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1 and "unknown perturbation kind(s): blur" in err and "Traceback" not in err
     assert "warp, rotate, noise, mask-drop, mask-blob or all" in err and not out.exists()
+    code = cli_main(["bench", "refine", str(meshes["good"]), "--perturb", "--perturb-seed", "-1", "--json", str(out)])
+    assert code == 1 and "perturbation seed -1" in capsys.readouterr().err and not out.exists()
+
+
+def test_perturb_kinds_keep_the_old_boolean():
+    assert perturb_kinds(True) == ("rotate", "noise") and perturb_kinds(False) == perturb_kinds(None) == ()
+    assert perturb_kinds("all") == PERTURB_KINDS and perturb_kinds(["mask-blob", "warp"]) == ("warp", "mask-blob")
+    with pytest.raises(InputError, match="unknown perturbation kind"):
+        perturb_kinds("rotate,twist")
 
 
 def test_cli_records_the_kinds_and_seed(meshes, tmp_path):

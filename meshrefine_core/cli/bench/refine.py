@@ -210,11 +210,19 @@ def perturb_record(kinds: Sequence[str], seed: int, faults=()) -> dict | None:
 
 
 def format_faults(faults) -> str:
-    """One line: each fault's kind, views and areas in percent of the mask."""
+    """One line: each fault's kind, views, the range of its areas (percent of the mask) and of its numbers."""
+
+    def span(xs, fmt: str) -> str:
+        lo, hi = min(xs), max(xs)
+        return format(lo, fmt) if lo == hi else f"{lo:{fmt}}-{hi:{fmt}}"
+
     parts = []
     for f in faults:
-        areas = ", ".join(f"{v}: {100 * a:.1f}%" for v, a in zip(f.views, f.areas))
-        parts.append(f"{f.kind} ({areas})")
+        words = [f"views {','.join(map(str, f.views)) or 'none'}"]
+        if f.areas:
+            words.append(f"area {span([100 * a for a in f.areas], '.1f')} %")
+        words += [f"{k} {span(v, '.2f')}" for k, v in f.info.items() if v]
+        parts.append(f"{f.kind} ({', '.join(words)})")
     return "; ".join(parts)
 
 
