@@ -135,11 +135,12 @@ class PerturbParams(Params):
 
 
 # --------------------------------------------------------------------------- results
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Fault:
     """What one kind did: ``views`` it changed, ``areas`` (per changed view, the fault's area as a
     fraction of the original mask's area), ``regions`` ((6, H, W) bool, the faulty pixels; all False
-    in untouched views) and ``info`` (JSON-ready numbers of the kind: angles, displacements)."""
+    in untouched views) and ``info`` (JSON-ready numbers of the kind: angles, displacements).
+    Compared by identity (it holds a tensor); compare :meth:`summary` and ``regions`` instead."""
 
     kind: str
     views: tuple[int, ...]
