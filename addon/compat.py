@@ -1,13 +1,27 @@
-"""Blender 4.2 – 5.0 API differences, in one place.
+"""Blender 4.2 – 5.2 API differences, in one place.
 
 Everything version-dependent the add-on touches goes through these helpers, so the rest of the
-add-on is written once. Facts (checked against the bpy 5.0.1 wheel; 4.2–4.5 from the release notes):
+add-on is written once. Facts, checked against the bpy wheels 4.2.23, 4.5.18, 5.0.1 and 5.2.3
+(``scripts/test_blender_versions.sh`` runs the add-on tests on each):
 
 - EEVEE's engine id is ``BLENDER_EEVEE_NEXT`` in 4.2–4.5 and ``BLENDER_EEVEE`` again from 5.0.
 - Image output: 5.0 adds ``ImageFormatSettings.media_type`` ('IMAGE' / 'MULTI_LAYER_IMAGE');
   before, a multilayer EXR was a ``file_format``.
-- ``Material.use_nodes`` is deprecated in 5.0 (materials always have a node tree).
+- ``Material.use_nodes`` is deprecated in 5.0 (a DeprecationWarning: removal expected in 6.0):
+  from 5.0 ``materials.new`` gives a node tree; in 4.2–4.5 ``node_tree`` is None until
+  ``use_nodes = True``.
 - ``Mesh.shade_smooth()`` exists from 4.1; before, ``polygons.use_smooth``.
+- ``wm.obj_import``, ``wm.ply_import``, ``wm.stl_import``, ``import_scene.gltf``,
+  ``bpy.utils.extension_path_user`` and ``bpy.app.online_access`` (False in a fresh, headless
+  Blender) exist in all four.
+- Python: 3.11 in 4.2–5.0, 3.13 from 5.1 (with numpy 2.x instead of 1.26).
+- No Python callbacks on properties (``update=``, ``poll=``): with the bpy 4.2 module, a Python
+  callback on any registered RNA property (even one unregistered again) makes the process crash
+  at exit (SIGSEGV in C static destructors: ``SpaceType::~SpaceType`` → ``bpy_class_free`` →
+  ``PyGILState_Ensure`` after the interpreter is gone), so every test that exits with the add-on
+  enabled fails there; bpy 4.5 hung at exit in one case (a lambda ``poll`` on a bare PropertyGroup).
+  So the add-on's properties carry none: the UI redraws on a change anyway, and what a ``poll``
+  would filter is checked when the operator runs.
 - Timers and the GPU module do not work in background mode / the bpy module.
 """
 
