@@ -3,7 +3,7 @@
 # then a results table (Markdown).
 #
 #   bash scripts/test_blender_versions.sh                 # 4.2, 4.5, 5.0 and 5.2
-#   bash scripts/test_blender_versions.sh 5.2             # a subset (any of the keys below)
+#   bash scripts/test_blender_versions.sh 5.2             # a subset: any of 4.2 4.5 5.0 5.2
 #   bash scripts/test_blender_versions.sh 4.2 5.0 -- -x -k render   # after --: arguments for pytest
 #   bash scripts/test_blender_versions.sh --rebuild 5.2   # recreate the venvs from scratch
 #   bash scripts/test_blender_versions.sh --setup-only    # only create/check the venvs
