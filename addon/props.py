@@ -3,8 +3,6 @@
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-from .selection import GEOMETRY_TYPES
-
 DEVICE_ITEMS = [
     ("PREFS", "Preferences", "Use the device chosen in the add-on preferences"),
     ("auto", "Auto", "CUDA if available, else Apple Metal, else CPU"),
@@ -21,11 +19,6 @@ PREVIEW_ITEMS = [
     ("masks", "Masks", "Stage 2: the six foreground masks"),
     ("coarse", "Coarse", "The six normal renders of the coarse mesh"),
 ]
-
-
-def _is_geometry(_settings, obj) -> bool:
-    """The Reference field offers only objects that can have surface geometry (the selection's types)."""
-    return obj.type in GEOMETRY_TYPES
 
 
 class MeshRefineSettings(bpy.types.PropertyGroup):
@@ -78,11 +71,12 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         items=[("-Y", "-Y", "Blender's front"), ("+Y", "+Y", ""), ("+X", "+X", ""), ("-X", "-X", "")],
     )
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="PREFS")
-    # No update= callback (see preview below). A deleted object clears the pointer by itself.
+    # No update= or poll= callback: the bpy 4.2 module crashes at exit once any property has a Python
+    # callback (addon/compat.py); selection.reference_triangles refuses what is not geometry instead.
+    # A deleted object clears the pointer by itself.
     reference: PointerProperty(
         name="Reference",
         type=bpy.types.Object,
-        poll=_is_geometry,
         description="A detailed object to refine the selection toward ('Refine toward reference'): "
         "Blender renders its normals and masks as stage 3's targets, so no model weights are needed",
     )

@@ -229,9 +229,7 @@ def test_reference_errors(tmp_path):
         bh.select_only([coarse.name])
         out["no_faces"] = run(step="REFERENCE", mode="SYNC")
         cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam")); bpy.context.scene.collection.objects.link(cam)
-        from addon import props
-        out["poll"] = [props._is_geometry(settings, o) for o in (ref, wire, cam)]
-        settings.reference = cam  # a script can set what the field's poll hides
+        settings.reference = cam  # the field has no poll callback (bpy 4.2's exit crash): refused at the run
         out["camera"] = run(step="REFERENCE", mode="SYNC")
         # the targets' key sees material edits (the colour views would change)
         from addon import reference
@@ -267,6 +265,5 @@ def test_reference_errors(tmp_path):
         assert "raised" in r and text in r["error"], (case, r)
         assert r["hint"] and "Traceback" not in r["raised"], (case, r)
     assert res["job_dirs"] == []  # refused before a job folder is made
-    assert res["poll"] == [True, True, False]  # the field offers geometry objects only
     assert res["signatures_differ"]
     assert res["hidden_ok"] == res["full"] > 48 * 24 * 2  # the Subdivision modifier applied

@@ -523,3 +523,23 @@ def test_addon_stage_plugin_keeps_the_core_refine(monkeypatch):
         sys.modules.pop("addon_stages", None)
     assert stages.STAGES["refine"].func == "meshrefine_core.stages.refine:run"
     assert stages.STAGES["refine"].load() is run_refine_stage
+
+
+def test_no_property_has_a_python_callback():
+    """The bpy 4.2 module crashes at exit (exit code -11) once any registered property has a Python
+    callback, even after it is unregistered (addon/compat.py; scripts/test_blender_versions.sh found it):
+    no ``update=``, ``poll=``, ``get=`` or ``set=`` on any ``*Property(...)`` of the add-on."""
+    import ast
+
+    found = []
+    for path in sorted((ROOT / "addon").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            name = getattr(node, "func", None)
+            name = getattr(name, "id", getattr(name, "attr", "")) if name is not None else ""
+            if isinstance(node, ast.Call) and name.endswith("Property"):
+                found += [
+                    f"{path.name}:{node.lineno} {name}({k.arg}=)"
+                    for k in node.keywords
+                    if k.arg in ("update", "poll", "get", "set")
+                ]
+    assert not found, found
