@@ -27,8 +27,6 @@ add-on is written once. Facts, checked against the bpy wheels 4.2.23, 4.5.18, 5.
 
 from __future__ import annotations
 
-import os
-
 import bpy
 
 VERSION = bpy.app.version
@@ -91,17 +89,6 @@ def shade_smooth(mesh) -> None:
         mesh.shade_smooth()
     else:  # pragma: no cover - Blender < 4.1 is not supported by the manifest
         mesh.polygons.foreach_set("use_smooth", [True] * len(mesh.polygons))
-
-
-def extension_user_dir(package: str, sub: str = "") -> str:
-    """The extension's own writable folder (``extensions/.user/<repo>/<id>/sub``)."""
-    try:
-        return bpy.utils.extension_path_user(package, path=sub, create=True)
-    except (ValueError, AttributeError, TypeError):
-        # Not installed as an extension (a repository checkout loaded directly): use the
-        # user config folder so the add-on still works, e.g. in tests.
-        base = bpy.utils.user_resource("CONFIG", path=os.path.join("meshrefine", sub), create=True)
-        return base
 
 
 def window_context():
