@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import bpy
 
-from .results import image_name
+from .results import distrusted_views, image_name
 
 
 class _Base:
@@ -125,16 +125,31 @@ class VIEW3D_PT_meshrefine_images(_Base, bpy.types.Panel):
         if not st.base_name:
             layout.label(text="Run a stage to see its images")
             return
+        distrusted = distrusted_views(st.job_path)
+        if distrusted:  # the masks stage's cross-view check (job.json stages.masks.info.distrusted)
+            box = layout.box()
+            box.alert = True
+            _wrapped(box, f"Masks distrusted: {', '.join(v.replace('_', ' ') for v in distrusted)}", icon="ERROR")
         img = bpy.data.images.get(image_name(st.base_name, s.preview))
         if img is None:
             layout.label(text="Not made yet: run its stage", icon="INFO")
             return
-        try:
-            img.preview_ensure()
-            layout.template_icon(icon_value=img.preview.icon_id, scale=9.0)
-        except (AttributeError, RuntimeError):
-            layout.label(text=img.name, icon="IMAGE_DATA")
-        layout.operator("meshrefine.show_image", icon="IMAGE").image = img.name
+        _image(layout, img)
+        check = bpy.data.images.get(image_name(st.base_name, "consistency")) if s.preview == "masks" else None
+        if (
+            check is not None
+        ):  # beside the masks: red = no other view explains it, blue = missing, red frame = distrusted
+            layout.label(text="Consistency: red extra, blue missing")
+            _image(layout, check)
+
+
+def _image(layout, img) -> None:
+    try:
+        img.preview_ensure()
+        layout.template_icon(icon_value=img.preview.icon_id, scale=9.0)
+    except (AttributeError, RuntimeError):
+        layout.label(text=img.name, icon="IMAGE_DATA")
+    layout.operator("meshrefine.show_image", icon="IMAGE").image = img.name
 
 
 CLASSES = (VIEW3D_PT_meshrefine, VIEW3D_PT_meshrefine_controls, VIEW3D_PT_meshrefine_images)

@@ -7,6 +7,7 @@ normalisation scale, so it lands at the coarse selection's place and size.
 
 from __future__ import annotations
 
+import json
 import os
 
 import bpy
@@ -25,18 +26,44 @@ IMAGE_FILES = {
     "normals": ([f"multiview/{folder.view_file('normal', i)}" for i in range(cameras.N_VIEWS)], True),
     "rgb": ([f"multiview/{folder.view_file('rgb', i)}" for i in range(cameras.N_VIEWS)], True),
     "masks": ([f"multiview/{folder.view_file('mask', i)}" for i in range(cameras.N_VIEWS)], True),
+    # the masks stage's cross-view check: mask grey, unexplained red, missing blue, distrusted framed red
+    "consistency": ([f"multiview/{folder.view_file('consistency', i)}" for i in range(cameras.N_VIEWS)], True),
 }
 #: stage → image kinds it produces
 STAGE_IMAGES = {
     "render": ["depth", "coarse"],
     "single": ["single"],
     "multiview": ["normals", "rgb"],
-    "masks": ["masks"],
+    "masks": ["masks", "consistency"],
 }
 
 
 def image_name(base: str, kind: str) -> str:
     return f"MR {base} {kind}"
+
+
+_DISTRUSTED: dict = {}  # job.json path -> (mtime, views): the panel redraws often
+
+
+def distrusted_views(job_root: str) -> list[str]:
+    """The views the masks stage distrusted (``job.json`` stages.masks.info.distrusted, view names),
+    [] if none, no such record, or no readable job.json. No bpy: testable anywhere."""
+    path = os.path.join(job_root, folder.JOB_FILE) if job_root else ""
+    try:
+        mtime = os.path.getmtime(path)
+    except OSError:
+        return []
+    hit = _DISTRUSTED.get(path)
+    if hit is not None and hit[0] == mtime:
+        return list(hit[1])
+    try:
+        with open(path, encoding="utf-8") as fh:
+            info = ((json.load(fh).get("stages") or {}).get("masks") or {}).get("info") or {}
+        views = [str(v) for v in info.get("distrusted") or [] if isinstance(v, str)]
+    except (OSError, ValueError, AttributeError):
+        views = []
+    _DISTRUSTED[path] = (mtime, views)
+    return list(views)
 
 
 # --------------------------------------------------------------------------- images

@@ -148,3 +148,93 @@ def test_larger_sam_option(tiny, tmp_path):
     assert sam.name == "sam-large"
     with pytest.raises(Exception, match="masks.method"):
         MaskParams.from_params({"method": "guess"})
+
+
+# --------------------------------------------------------------------------- cross-view consistency
+def consistent_job(root, blob_view=0, drop_view=2):
+    """A job whose six RGB views show one ellipsoid (red on white) as the rig sees it, except a red
+    blob of background beside it in ``blob_view`` and a part cut off in ``drop_view``."""
+    import trimesh
+
+    from meshrefine_core.job.cameras import CameraRig
+    from meshrefine_core.refine import render_targets
+
+    m = trimesh.creation.icosphere(4)
+    v, f = np.asarray(m.vertices) * [0.45, 0.3, 0.25], np.asarray(m.faces)
+    rig = CameraRig.fit(v)
+    masks = render_targets(v, f, rig, RES)[1].numpy() > 0.5
+    job = JobDir.create(root, {"prompt": "an egg", "masks": {"method": "threshold"}})
+    rig.save(job.path("cameras.json"))
+    yy, xx = np.mgrid[:RES, :RES]
+    cols = np.nonzero(masks[blob_view].any(0))[0]
+    for i in range(6):
+        write_mask_png(job.path(f"render/{view_file('mask', i)}"), masks[i].astype(np.float32))
+        obj = masks[i].copy()
+        if i == blob_view:  # a disk of background touching the right end of the object
+            obj |= (xx - (cols[-1] + 10)) ** 2 + (yy - RES / 2) ** 2 < 18**2
+        if i == drop_view:
+            obj &= xx < np.nonzero(obj.any(0))[0][-1] - 25  # the right end cut off
+        rgb = np.ones((RES, RES, 3), np.float32)
+        rgb[obj] = [0.8, 0.2, 0.1]
+        write_rgb_png(job.path(f"multiview/{view_file('rgb', i)}"), rgb)
+    return job
+
+
+def test_stage_records_which_views_are_distrusted(tmp_path):
+    job = consistent_job(tmp_path / "job")
+    logs = []
+    run_stages(job, ["masks"], log=logs.append)
+    info = json.loads(job.path("job.json").read_text())["stages"]["masks"]["info"]
+    assert info["consistency"] == "checked" and info["distrusted"] == ["front", "right"]
+    views = info["views"]
+    assert views[0]["unexplained"] > 0.02 and views[2]["missing"] > 0.02  # over MaskParams.distrust_share
+    assert [v["distrusted"] for v in views] == [True, False, True, False, False, False]
+    assert all(v["unexplained"] < 0.005 and v["missing"] < 0.005 for i, v in enumerate(views) if i not in (0, 2))
+    assert any("distrusted views" in m and "front, right" in m for m in logs)
+    from meshrefine_core.job.images import read_rgb_png
+
+    for i in range(6):
+        rgb, _ = read_rgb_png(job.path(f"multiview/{view_file('consistency', i)}"))
+        assert rgb.shape == (RES, RES, 3)
+        frame_red = rgb[0, :, 0].mean() > 0.9 and rgb[0, :, 1].mean() < 0.3
+        assert frame_red == (i in (0, 2))
+    red = read_rgb_png(job.path(f"multiview/{view_file('consistency', 0)}"))[0][4:-4, 4:-4]
+    blue = read_rgb_png(job.path(f"multiview/{view_file('consistency', 2)}"))[0][4:-4, 4:-4]
+    assert ((red[..., 0] > 0.9) & (red[..., 1] < 0.3)).sum() > 300  # the blob's pixels, in red
+    assert ((blue[..., 2] > 0.9) & (blue[..., 0] < 0.3)).sum() > 300  # the cut-off part, in blue
+
+
+def test_stage_without_cameras_skips_the_check(tmp_path, monkeypatch):
+    job, _ = make_views_job(tmp_path / "job", tmp_path / "no-models", method="threshold")
+    run_stages(job, ["masks"])
+    info = json.loads(job.path("job.json").read_text())["stages"]["masks"]["info"]
+    assert info["consistency"].startswith("skipped") and info["distrusted"] == []
+    assert "unexplained" not in info["views"][0]
+
+
+def test_addon_names_the_distrusted_views(tmp_path):
+    """The add-on's reading of job.json (bpy-free, run in the bpy wheel's Python as the add-on is)
+    and its preview kind for the consistency images."""
+    from blender_helpers import run_blender
+
+    job = consistent_job(tmp_path / "job")
+    run_stages(job, ["masks"])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "job.json").write_text("{not json")
+    got = run_blender(
+        f"""
+        from addon import results
+        emit({{
+            "job": results.distrusted_views({str(job.root)!r}),
+            "bad": results.distrusted_views({str(tmp_path / "bad")!r}),
+            "none": results.distrusted_views({str(tmp_path / "nowhere")!r}),
+            "kinds": results.STAGE_IMAGES["masks"],
+            "files": results.IMAGE_FILES["consistency"][0],
+        }})
+        """,
+        tmp_path,
+    )
+    assert got["job"] == ["front", "right"] and got["bad"] == [] and got["none"] == []
+    assert got["kinds"] == ["masks", "consistency"]
+    assert got["files"] == [f"multiview/consistency_{i:02d}.png" for i in range(6)]
+    assert all(job.path(f).exists() for f in got["files"])

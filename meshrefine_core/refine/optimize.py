@@ -29,8 +29,12 @@ from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses
 from .params import RefineParams
+from .robust import band_weights, blur, mask_consistency, normal_rotations, resample, residual_weights, rotation_degrees
 from .targets import RefineTargets
 from .views import ViewRenderer
+
+#: robustness lengths are given in pixels of a view this size (perturb.py's convention) and scaled
+REFERENCE_RESOLUTION = 256
 
 #: ``snapshot(step, vertices, faces) -> preview path or None``, called every ``snapshot_every`` steps.
 SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], Optional[str]]
@@ -72,6 +76,36 @@ def visibility_scale(normals: torch.Tensor, view_dirs: torch.Tensor, strength: f
     return 1.0 + strength * (1.0 - seen) ** 2
 
 
+@torch.no_grad()
+def static_weights(
+    p: RefineParams, targets: RefineTargets, renderer: ViewRenderer, v0: torch.Tensor, f0: torch.Tensor
+) -> tuple[torch.Tensor | None, dict]:
+    """(6, H, W) per-pixel trust in the targets at their resolution from the options that need only
+    the targets, the rig and the coarse mesh (``consistency``, ``sil_band_px``; refine/robust.py), or
+    None when both are off; and a log record (per view, the shares flagged extra and missing)."""
+    if not p.consistency and p.sil_band_px <= 0:
+        return None, {}
+    res = targets.resolution
+    px = res / REFERENCE_RESOLUTION
+    coarse = renderer.render(v0, f0, res)[..., 3]
+    weights, record = torch.ones_like(targets.masks), {}
+    if p.consistency:
+        c = mask_consistency(
+            targets.masks,
+            renderer.mvp,
+            renderer.pixel_size,
+            coarse,
+            tolerance_px=round(p.consistency_tolerance_px * px),
+            inset_px=max(1, round(p.consistency_inset_px * px)),
+        )
+        weights = weights * c.weights
+        extra, missing = c.shares(targets.masks)
+        record = {"extra": [round(x, 4) for x in extra], "missing": [round(x, 4) for x in missing]}
+    if p.sil_band_px > 0:
+        weights = weights * band_weights(targets.masks, coarse, p.sil_band_px * px)
+    return weights, record
+
+
 def refine_mesh(
     verts,
     faces,
@@ -111,6 +145,10 @@ def refine_mesh(
     images: dict[int, torch.Tensor] = {}
     view_w = torch.tensor(p.view_weights, dtype=torch.float32, device=dev)
     band = DistanceBand(v0.cpu().numpy(), f0.cpu().numpy(), p.max_offset, seed=p.seed) if p.max_offset > 0 else None
+    trust, trust_log = static_weights(p, targets, renderer, v0, f0)  # (6, H, W) or None
+    weights = trust  # times the IRLS weights once they exist
+    weighted: dict[int, tuple] = {}  # per resolution: (6, R, R) weights, the weighted targets
+    irls_from = int(math.ceil(p.irls_start * p.iters))
 
     lo, hi = p.optimizer.edge_len_lims
 
@@ -124,6 +162,19 @@ def refine_mesh(
     log: list[dict] = []
     if repair.changed:
         log.append({"step": 0, "repair": asdict(repair)})
+    if trust_log:
+        log.append({"step": 0, "consistency": trust_log})
+    switch = next((i for i in range(1, p.iters) if res_at(i) != res_at(0)), 0)
+
+    def aligned(tg: RefineTargets, step: int) -> RefineTargets:
+        """``tg`` with each view's normals rotated onto the current mesh's render (``align_normals``)."""
+        with torch.no_grad():
+            now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)
+            img = tg.image(full_res)
+            rot = normal_rotations(now, img if weights is None else img * resample(weights, full_res)[..., None])
+        log.append({"step": step, "normal_rotation_deg": [round(x, 3) for x in rotation_degrees(rot)]})
+        return RefineTargets(torch.einsum("vij,vhwj->vhwi", rot, tg.normals), tg.masks)
+
     t0 = time.perf_counter()
     clamped = 0
     res = res_at(0)
@@ -153,10 +204,20 @@ def refine_mesh(
         if new_res != res or it == 0:
             res = new_res
             opt.params = replace(opt.params, edge_len_lims=(floor_for(res), hi))
+        if p.align_normals and (it == 0 or it == switch):
+            targets, images, weighted = aligned(targets, it), {}, {}
+        if p.irls_every > 0 and it >= irls_from and (it - irls_from) % p.irls_every == 0:
+            with torch.no_grad():  # the current residual, all six views at full resolution
+                now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)
+                irls = residual_weights(now, targets.image(full_res), p.irls_scale)
+            weights, weighted = (irls if trust is None else trust * irls), {}
         if res not in images:
             images = {res: targets.image(res)}  # keep only the current resolution's targets
             target_box = {res: foreground_box(images[res].abs().sum(-1))}
-        tgt = images[res]
+        if weights is not None and res not in weighted:
+            w_res = resample(weights, res)
+            weighted = {res: (w_res, images[res] * w_res[..., None])}
+        tgt = images[res] if weights is None else weighted[res][1]
         if p.views_per_step < 6:
             views = torch.randperm(6, generator=gen)[: p.views_per_step].sort().values.to(dev)
             tgt_v, w_v = tgt.index_select(0, views), view_w.index_select(0, views)
@@ -168,9 +229,16 @@ def refine_mesh(
             opt.vertices, opt.faces, res, views, topo, face_weight=p.face_normal_weight, crop_to=target_box[res]
         )
         r0, r1, c0, c1 = renderer.last_box  # the window rendered: it holds the mesh and the targets' foreground
+        tgt_v = tgt_v[:, r0:r1, c0:c1]
+        if weights is not None:  # a weighted L1: w·|p − t| = |w·p − w·t|
+            w_pix = weighted[res][0] if views is None else weighted[res][0].index_select(0, views)
+            pred = pred * w_pix[:, r0:r1, c0:c1, None]
+        if p.warp_blur_px > 0 and res == full_res:
+            sigma = p.warp_blur_px * res / REFERENCE_RESOLUTION
+            pred, tgt_v = blur(pred, sigma), blur(tgt_v, sigma)
         total, parts = refine_losses(
             pred,
-            tgt_v[:, r0:r1, c0:c1],
+            tgt_v,
             w_v,
             p.w_normal,
             p.w_grad,

@@ -57,6 +57,31 @@ class RefineParams(Params):
     unseen_smoothing: float = bounded(4.0, 0, 1000)
     #: at the end, smooth the surface locally where faces cross (pleats), at most this many rounds
     untangle_rounds: int = bounded(20, 0, 1000)
+    # robustness to faulty views (refine/robust.py, docs/refine.md "Robustness to faulty views"):
+    # per-view, per-pixel weights on both images of the loss, computed at the start (IRLS: every
+    # ``irls_every`` steps)
+    #: cross-view consistency of the masks: weight 0 on mask pixels outside the other views' visual
+    #: hull, and on background the other views' hull and the coarse mesh's render both call object
+    consistency: bool = False
+    #: ... within this many pixels (of a 256² view) of the hull / inside the outlines
+    consistency_tolerance_px: int = bounded(1, 0, 64)
+    consistency_inset_px: int = bounded(3, 0, 64)
+    #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
+    #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)
+    sil_band_px: float = bounded(0.0, 0, 1000)
+    #: iteratively reweighted: every this many steps (0: off), per-pixel Cauchy weights of the
+    #: blurred residual (scale ``irls_scale``) times per-view weights (median view error over the
+    #: view's), from ``irls_start`` of the steps on
+    irls_every: int = bounded(0, 0, 100_000)
+    irls_scale: float = bounded(0.3, 0, 10, lo_open=True)
+    irls_start: float = bounded(0.3, 0, 1)
+    #: per-view rotation of the target normals: each view's normals are rotated onto the render's
+    #: (least squares over the foreground, refine/robust.py ``normal_rotations``): the coarse mesh's
+    #: at the start, the current mesh's at the switch to full resolution
+    align_normals: bool = False
+    #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
+    #: 256² view) during the full-resolution steps (0: off)
+    warp_blur_px: float = bounded(0.0, 0, 16)
     # reporting
     log_every: int = bounded(10, 1, 1_000_000)
     snapshot_every: int = bounded(100, 0, 1_000_000, help="0: no previews")

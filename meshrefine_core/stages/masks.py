@@ -9,6 +9,16 @@ Without SAM weights the stage falls back to a white-background threshold (Wonder
 views on white) with morphological clean-up (scipy.ndimage), keeping only components that meet
 the enlarged coarse box. The fallback is always reported: in the log, in a progress message and in
 ``job.json`` (``stages.masks.info.method = "threshold"``, ``fallback = true``, ``fallback_reason``).
+
+Then the six masks are checked against each other and the coarse silhouettes (refine/robust.py
+``mask_consistency``, docs/refine.md "Robustness to faulty views"): per view, ``iou_with_coarse``,
+``unexplained`` (the share of its mask area outside the visual hull of the other five masks) and
+``missing`` (the share, of its mask area, of background where the other views' hull and the coarse
+silhouette both show the object). A view over ``distrust_share`` in either, or under
+``distrust_iou``, is listed in ``info.distrusted`` (view names) and marked ``distrusted`` in
+``info.views``; ``multiview/consistency_XX.png`` shows each view's mask (grey), its unexplained
+pixels (red) and its missing ones (blue), framed in red when distrusted. Without ``cameras.json``
+(a job made outside the pipeline) the check is skipped and ``info.consistency`` says so.
 """
 
 from __future__ import annotations
@@ -18,10 +28,10 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..job.cameras import N_VIEWS
+from ..job.cameras import N_VIEWS, VIEW_NAMES, CameraRig
 from ..job.errors import InputError, ModelError
 from ..job.folder import view_file
-from ..job.images import read_mask_png, read_rgb_png, write_mask_png
+from ..job.images import read_mask_png, read_rgb_png, write_mask_png, write_rgb_png
 from ..job.params import Params, bounded, choice
 from ..pipelines.masks import box_mask, iou, load_sam, mask_box, sam_object_mask, threshold_mask
 
@@ -41,6 +51,17 @@ class MaskParams(Params):
     #: fallback: a pixel is foreground when some channel is this far below white
     white_threshold: float = bounded(0.06, 0, 1)
     min_area: float = bounded(0.002, 0, 1)  # components smaller than this share of the image are dropped
+    #: a view whose unexplained or missing share of its mask area is above this is distrusted
+    distrust_share: float = bounded(0.02, 0, 1)
+    #: ... and one whose mask's IoU with the coarse silhouette is below this
+    distrust_iou: float = bounded(0.5, 0, 1)
+    #: the consistency check's lengths in pixels of a 256² view (refine/robust.py mask_consistency)
+    consistency_tolerance_px: int = bounded(1, 0, 64)
+    consistency_inset_px: int = bounded(3, 0, 64)
+
+
+#: preview colours (RGB): the mask, its pixels the other views cannot explain, the missing ones, the frame
+CONSISTENCY_COLOURS = {"mask": (0.6, 0.6, 0.6), "unexplained": (1.0, 0.15, 0.1), "missing": (0.1, 0.4, 1.0)}
 
 
 def run(ctx) -> dict:
@@ -90,9 +111,61 @@ def run(ctx) -> dict:
             preview=str(ctx.path(f"multiview/{view_file('mask', i)}")),
         )
     info = {"method": method, "fallback": seg is None, "params": asdict(p), "views": per_view}
+    info.update(check_consistency(ctx, p, per_view))
     if seg is None:
         info["fallback_reason"] = reason or "method = threshold was requested"
         info["fallback"] = p.method == "auto"
     else:
         info["sam_model"] = seg.name
     return info
+
+
+def consistency_preview(mask: np.ndarray, extra: np.ndarray, missing: np.ndarray, distrusted: bool) -> np.ndarray:
+    """(H, W, 3) RGB preview of one view's check (colours :data:`CONSISTENCY_COLOURS`; a red frame when distrusted)."""
+    rgb = np.zeros((*mask.shape, 3), np.float32)
+    rgb[mask > 0.5] = CONSISTENCY_COLOURS["mask"]
+    rgb[extra] = CONSISTENCY_COLOURS["unexplained"]
+    rgb[missing] = CONSISTENCY_COLOURS["missing"]
+    if distrusted:
+        b = max(2, mask.shape[0] // 64)
+        for edge in (np.s_[:b], np.s_[-b:]):
+            rgb[edge, :] = CONSISTENCY_COLOURS["unexplained"]
+            rgb[:, edge] = CONSISTENCY_COLOURS["unexplained"]
+    return rgb
+
+
+def check_consistency(ctx, p: MaskParams, per_view: list[dict]) -> dict:
+    """The cross-view check of the written masks (module docstring): fills ``per_view`` in place,
+    writes ``multiview/consistency_XX.png``; returns the info keys ``distrusted`` and ``consistency``."""
+    import torch
+
+    from ..refine.robust import mask_consistency
+
+    cams = ctx.path("cameras.json")
+    if not cams.exists():
+        ctx.log("masks: no cameras.json, the cross-view consistency check is skipped")
+        return {"distrusted": [], "consistency": "skipped: no cameras.json"}
+    rig = CameraRig.load(cams)
+    masks = np.stack([read_mask_png(ctx.path(f"multiview/{view_file('mask', i)}")) for i in range(N_VIEWS)])
+    coarse = np.stack([read_mask_png(ctx.path(f"render/{view_file('mask', i)}")) for i in range(N_VIEWS)])
+    px = masks.shape[-1] / 256
+    c = mask_consistency(
+        torch.as_tensor(masks, dtype=torch.float32),
+        torch.as_tensor(rig.mvp(), dtype=torch.float32),
+        rig.ortho_scale,
+        torch.as_tensor(coarse, dtype=torch.float32),
+        tolerance_px=round(p.consistency_tolerance_px * px),
+        inset_px=max(1, round(p.consistency_inset_px * px)),
+    )
+    extra, missing = c.shares(torch.as_tensor(masks))
+    distrusted = []
+    for i, view in enumerate(per_view):
+        bad = extra[i] > p.distrust_share or missing[i] > p.distrust_share or view["iou_with_coarse"] < p.distrust_iou
+        view.update(unexplained=round(extra[i], 4), missing=round(missing[i], 4), distrusted=bool(bad))
+        if bad:
+            distrusted.append(VIEW_NAMES[i])
+        preview = consistency_preview(masks[i], c.extra[i].numpy(), c.missing[i].numpy(), bad)
+        write_rgb_png(ctx.path(f"multiview/{view_file('consistency', i)}"), preview)
+    if distrusted:
+        ctx.log(f"masks: distrusted views (inconsistent with the others or the coarse mesh): {', '.join(distrusted)}")
+    return {"distrusted": distrusted, "consistency": "checked"}

@@ -19,6 +19,7 @@ its masks. Each row records the kinds, the seed and every fault's views and area
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -111,9 +112,13 @@ def _samples(v, f, n, seed):
     return np.asarray(pts), np.asarray(mesh.face_normals)[idx]
 
 
-def surface_metrics(v_ref, f_ref, v, f, samples: int = 100_000, seed: int = 0) -> dict:
+def surface_metrics(
+    v_ref, f_ref, v, f, samples: int = 100_000, seed: int = 0, near: Callable[[np.ndarray], np.ndarray] | None = None
+) -> dict:
     """Chamfer-L1 ×100, normal consistency, F-scores (τ 0.01, 0.005, in %), flipped share, watertight,
-    self-intersecting face pairs, faces."""
+    self-intersecting face pairs, faces; the 99th percentile of both directions' distances ×100
+    (``p99``), and with ``near`` (points (N, 3) → bool, e.g. :func:`fault_test`) the same over the
+    samples of either mesh it selects (``near_p99``, ``near_points``)."""
     pr, nr = _samples(v_ref, f_ref, samples, seed)
     pm, nm = _samples(v, f, samples, seed + 1)
     d_mr, i_mr = cKDTree(pr).query(pm, workers=1)  # mesh -> reference (precision)
@@ -123,7 +128,12 @@ def surface_metrics(v_ref, f_ref, v, f, samples: int = 100_000, seed: int = 0) -
     out = {
         "chamfer": float(50.0 * (d_mr.mean() + d_rm.mean())),
         "nc": float(0.5 * (np.abs(dots_m).mean() + np.abs(dots_r).mean())),
+        "p99": float(100.0 * np.percentile(np.concatenate([d_mr, d_rm]), 99)),
     }
+    if near is not None:
+        d = np.concatenate([d_mr[near(pm)], d_rm[near(pr)]])
+        out["near_p99"] = float(100.0 * np.percentile(d, 99)) if len(d) else None
+        out["near_points"] = int(len(d))
     for tau, name in ((0.01, "f1"), (0.005, "f05")):
         prec, rec = (d_mr < tau).mean(), (d_rm < tau).mean()
         out[name] = float(100.0 * 2 * prec * rec / max(prec + rec, 1e-12))
@@ -132,6 +142,36 @@ def surface_metrics(v_ref, f_ref, v, f, samples: int = 100_000, seed: int = 0) -
     out["self_intersections"] = self_intersections(v, f)
     out["faces"] = int(len(f))
     return out
+
+
+#: the faults whose pixels :func:`fault_test` watches: the wrong masks
+MASK_FAULTS = ("mask-drop", "mask-blob")
+
+
+def fault_test(faults, rig: CameraRig, grow_px: int = 3) -> Callable[[np.ndarray], np.ndarray] | None:
+    """points (N, 3) → bool: the point projects into a wrong-mask pixel (the :data:`MASK_FAULTS`
+    regions, grown by ``grow_px``) of some view; None when no such fault exists."""
+    from ...refine.perturb import dilate
+
+    regions = [f.regions for f in faults if f.kind in MASK_FAULTS]
+    if not regions:
+        return None
+    region = dilate(torch.stack(regions).any(0), grow_px).cpu().numpy()  # (6, H, W)
+    h, w = region.shape[1:]
+    mvps = rig.mvp()
+
+    def near(points: np.ndarray) -> np.ndarray:
+        ph = np.concatenate([points, np.ones((len(points), 1))], 1)
+        hit = np.zeros(len(points), bool)
+        for mvp, reg in zip(mvps, region):
+            clip = ph @ mvp.T
+            col = np.floor((clip[:, 0] / clip[:, 3] + 1.0) * 0.5 * w).astype(np.int64)
+            row = np.floor((1.0 - clip[:, 1] / clip[:, 3]) * 0.5 * h).astype(np.int64)
+            ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+            hit[ok] |= reg[row[ok], col[ok]]
+        return hit
+
+    return near
 
 
 def bench_one(
@@ -161,6 +201,11 @@ def bench_one(
         targets, faults = targets.with_faults(kinds, perturb_seed)
         if log:
             log(f"{name}: perturbed targets, " + format_faults(faults))
+    # where the wrong masks of --perturb all at this seed are, clean run or not (so the two compare)
+    near = fault_test(
+        faults if set(MASK_FAULTS) <= set(kinds) else RefineTargets(normals, masks).with_faults("all", perturb_seed)[1],
+        rig,
+    )
     if coarse == "decimate":
         v_c, f_c = decimate_coarse(v_gt, f_gt)
     elif coarse == "hull":
@@ -175,7 +220,7 @@ def bench_one(
         "mesh": name,
         "error": None,
         "coarse": surface_metrics(v_gt, f_gt, v_c, f_c, samples),
-        "refined": surface_metrics(v_gt, f_gt, v_r, f_r, samples),
+        "refined": surface_metrics(v_gt, f_gt, v_r, f_r, samples, near=near),
         "seconds": round(seconds, 2),
         "cpu_seconds": round(cpu, 2),
         "iters": int(iters),
@@ -187,10 +232,19 @@ def bench_one(
         "perturb": perturb_record(kinds, perturb_seed, faults),
         "device": device,
         "threads": torch.get_num_threads(),
+        "params": changed_params(p),
     }
     if log:
         log(format_row(row))
     return row
+
+
+def changed_params(p) -> dict:
+    """The refinement parameters that differ from :class:`RefineParams`' defaults (``iters`` aside)."""
+    from ...refine import RefineParams
+
+    base, now = RefineParams().to_dict(), p.to_dict()
+    return {k: v for k, v in now.items() if k != "iters" and base.get(k) != v}
 
 
 def perturb_kinds(perturb: bool | str | Sequence[str] | None) -> tuple[str, ...]:
@@ -228,7 +282,7 @@ def format_faults(faults) -> str:
 
 HEADER = (
     f"{'mesh':<15} {'':>7} {'chamfer':>8} {'NC':>6} {'F@1%':>6} {'F@.5%':>6} {'flip%':>6} {'wt':>3} "
-    f"{'self-x':>6} {'faces':>7} {'sec':>7} {'it/s':>6}"
+    f"{'self-x':>6} {'faces':>7} {'p99':>6} {'near99':>6} {'sec':>7} {'it/s':>6}"
 )
 
 
@@ -268,7 +322,8 @@ def format_row(r: dict) -> str:
         lines.append(
             f"{r['mesh'] if kind == 'coarse' else '':<15} {kind:>7} {m['chamfer']:>8.3f} {m['nc']:>6.3f} "
             f"{m['f1']:>6.1f} {m['f05']:>6.1f} {100 * m['flipped']:>6.2f} {'y' if m['watertight'] else 'n':>3} "
-            f"{m.get('self_intersections', -1):>6} {m['faces']:>7} {tail}"
+            f"{m.get('self_intersections', -1):>6} {m['faces']:>7} {m.get('p99', 0):>6.2f} "
+            f"{m['near_p99'] if m.get('near_p99') is not None else 0:>6.2f} {tail}"
         )
     return "\n".join(lines)
 
@@ -329,4 +384,45 @@ JSON_KEYS = (
     "perturb",
     "device",
     "threads",
+    "params",
 )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m meshrefine_core.cli.bench.refine``: ``meshrefine bench refine`` with refinement
+    parameters (``--set consistency=true --set sil_band_px=4``: any :class:`RefineParams` field), to
+    compare variants of stage 3 on one protocol."""
+    import argparse
+
+    from ...job.errors import EXIT_ERROR, EXIT_OK
+    from ...job.params import parse_overrides
+    from ...refine import RefineParams
+
+    ap = argparse.ArgumentParser(prog="python -m meshrefine_core.cli.bench.refine", description=main.__doc__)
+    ap.add_argument("meshes", nargs="*")
+    ap.add_argument("--iters", type=int, default=2000)
+    ap.add_argument("--coarse", default="decimate", choices=["decimate", "hull"])
+    ap.add_argument("--perturb", default=None, metavar="KIND[,KIND...]")
+    ap.add_argument("--perturb-seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a RefineParams field")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    try:
+        params = RefineParams.from_params(parse_overrides(args.set))
+        rows = bench_refine(
+            args.meshes or None,
+            args.iters,
+            args.coarse,
+            args.json,
+            params,
+            perturb=args.perturb,
+            perturb_seed=args.perturb_seed,
+        )
+    except MeshRefineError as e:
+        print(f"error: {e.message} ({e.hint})", file=sys.stderr)
+        return EXIT_ERROR
+    return EXIT_ERROR if any(r.get("error") for r in rows) else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,268 @@
+"""Robust stage 3: how far to trust each target pixel when the generated views are faulty.
+
+Generated masks are wrong in ways one view cannot tell (``perturb.py`` models them: a leg cut off,
+a blob of background taken for the object, views that disagree by a few pixels). Each function
+below turns the targets (and what else stage 3 knows: the rig, the coarse mesh's renders, the
+current renders) into per-view, per-pixel weights in [0, 1], ``(6, H, W)``; :func:`optimize.refine_mesh`
+multiplies both images of the loss by their product (a weighted L1: w·|p − t| = |w·p − w·t|),
+so the loss and its compiled kernel are unchanged. Which are on is :class:`RefineParams`'s
+``consistency``, ``sil_band_px``, ``irls_every`` and ``warp_blur_px`` (docs/refine.md,
+"Robustness to faulty views").
+
+- :func:`mask_consistency` — cross-view consistency of the masks: a mask pixel of view i is
+  *extra* when its ray misses the visual hull of the other five views' silhouettes, and
+  *missing* when it is background although the other views' hull and the coarse mesh's render
+  both show the object there;
+- :func:`band_weights` — where a target mask disagrees with the coarse silhouette, trust it
+  less the farther it is from the coarse silhouette's outline;
+- :func:`residual_weights` — iteratively reweighted: per-pixel (Cauchy) and per-view confidence
+  from the current residual;
+- :func:`blur` — a Gaussian low-pass of both images (a warp of a few pixels costs less).
+
+All are pure: new tensors, inputs untouched, no gradients (the weights are constants of the loss).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as tf
+
+from .perturb import dilate
+
+
+def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
+    """(..., H, W) bool shrunk by ``radius`` pixels (square neighbourhood; outside the image counts as in)."""
+    return ~dilate(~region, radius) if radius > 0 else region.clone()
+
+
+def _grow(region: torch.Tensor, radius: int) -> torch.Tensor:
+    return dilate(region, radius) if radius > 0 else region.clone()
+
+
+# --------------------------------------------------------------------------- visual hull
+def _grow_rows(region: torch.Tensor, radius: int) -> torch.Tensor:
+    """(..., H, W) bool grown by ``radius`` pixels along the rows only."""
+    if radius <= 0:
+        return region.clone()
+    x = region.float().reshape(-1, 1, *region.shape[-2:])
+    y = tf.max_pool2d(x, (1, 2 * radius + 1), stride=1, padding=(0, radius))
+    return (y > 0).reshape(region.shape)
+
+
+def slice_columns(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
+    """(B, grid²) image column of each point of a ``grid``² lattice filling the frame's square in the
+    horizontal plane (side ``ortho_scale``, centred on the origin), in each view of ``mvp`` (B, 4, 4); −1 off
+    the frame. The rig's views are orthographic at elevation 0 (docs/conventions.md): a point's image row
+    depends on its height alone, the same in every view, and its column on its horizontal place alone,
+    so the visual hull can be carved one image row (one horizontal slice) at a time."""
+    lin = (torch.arange(grid, dtype=torch.float64) + 0.5) / grid * ortho_scale - ortho_scale / 2
+    x, y = torch.meshgrid(lin, lin, indexing="ij")
+    m = mvp.double().cpu()
+    cx = m[:, 0, 0, None] * x.flatten() + m[:, 0, 1, None] * y.flatten() + m[:, 0, 3, None]
+    col = torch.floor((cx / m[:, 3, 3, None] + 1.0) * (0.5 * w)).long()
+    return torch.where((col >= 0) & (col < w), col, torch.full_like(col, -1)).to(mvp.device)
+
+
+def check_rig(mvp: torch.Tensor) -> None:
+    """The slice carving's assumption: every view's clip x ignores height, clip y is height alone,
+    and both are the same affine map of it in every view (orthographic, elevation 0, one scale)."""
+    m = mvp.double()
+    ok = (
+        bool((m[:, 0, 2].abs() < 1e-6).all())
+        and bool((m[:, 1, :2].abs() < 1e-6).all())
+        and bool(torch.allclose(m[:, 1], m[:1, 1].expand_as(m[:, 1]), atol=1e-6))
+        and bool(torch.allclose(m[:, 3], torch.tensor([0.0, 0, 0, 1], dtype=m.dtype, device=m.device)))
+    )
+    if not ok:
+        raise ValueError("mask consistency needs the rig's views: orthographic, elevation 0, one ortho scale")
+
+
+def others_hull(masks: torch.Tensor, mvp: torch.Tensor, ortho_scale: float, grid: int = 0, carve_px: int = 1):
+    """(6, H, W) bool: pixel p of view i sees the visual hull of the *other* views' silhouettes
+    (``masks`` > 0.5, each grown by ``carve_px`` along its rows so that the hull is conservative).
+    Carved per horizontal slice (:func:`slice_columns`) on a ``grid``² lattice (0: half the image
+    width, cells 2 pixels wide); each cell is splatted into view i with its footprint."""
+    check_rig(mvp)
+    b, h, w = masks.shape
+    grid = grid or max(16, w // 2)
+    fg = _grow_rows(masks > 0.5, carve_px)
+    rows = fg.any(2).sum(0) >= b - 1  # elsewhere no cell is inside b - 1 views
+    fg = fg[:, rows]
+    cols = slice_columns(mvp, ortho_scale, grid, w)  # (B, G²)
+    inside = torch.stack([(c >= 0) & fg[j][:, c.clamp_min(0)] for j, c in enumerate(cols)])  # (B, H', G²)
+    count = inside.sum(0, dtype=torch.int8)
+    out = torch.zeros(b, int(rows.sum()), w + 1, device=masks.device)
+    for i in range(b):
+        occ = ((count - inside[i].to(torch.int8)) == b - 1).float()
+        idx = torch.where(cols[i] >= 0, cols[i], torch.full_like(cols[i], w)).expand(len(occ), -1)
+        out[i].scatter_reduce_(1, idx, occ, "amax")
+    full = torch.zeros(b, h, w, dtype=torch.bool, device=masks.device)
+    full[:, rows] = out[..., :w] > 0
+    foot = max(1, math.ceil(0.75 * w / grid - 0.5))  # a cell seen at 45° is √2 cells wide
+    return _grow_rows(full, foot)
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """:func:`mask_consistency`'s result: ``weights`` (6, H, W) in {0, 1}; ``extra`` (mask pixels the
+    other views cannot explain) and ``missing`` (background where the other views and the coarse
+    mesh show the object), (6, H, W) bool; ``hull`` the other views' hull seen by each view."""
+
+    weights: torch.Tensor
+    extra: torch.Tensor
+    missing: torch.Tensor
+    hull: torch.Tensor
+
+    def shares(self, masks: torch.Tensor) -> tuple[list[float], list[float]]:
+        """Per view, the extra and the missing pixels as a share of the view's mask area."""
+        area = (masks > 0.5).flatten(1).sum(1).clamp_min(1).double()
+        extra = (self.extra.flatten(1).sum(1) / area).tolist()
+        missing = (self.missing.flatten(1).sum(1) / area).tolist()
+        return extra, missing
+
+
+@torch.no_grad()
+def mask_consistency(
+    masks: torch.Tensor,
+    mvp: torch.Tensor,
+    ortho_scale: float,
+    coarse_masks: torch.Tensor | None = None,
+    grid: int = 0,
+    tolerance_px: int = 1,
+    inset_px: int = 3,
+) -> Consistency:
+    """Cross-view consistency of the six ``masks`` (6, H, W) seen by the rig's views ``mvp`` (6, 4, 4).
+
+    *Missing* (only with ``coarse_masks``, the coarse mesh's coverage in the same views): background
+    pixels whose neighbourhood (``inset_px`` inside the outlines, so that a coarse mesh a few pixels
+    off the truth flags nothing) is inside both the coarse silhouette and the other views' hull
+    (:func:`others_hull`), grown back to the outline. *Extra*: mask pixels of view i farther than
+    ``tolerance_px`` from the hull of the other views' masks with their missing parts filled in (else
+    a leg one view lacks would make the leg of the opposite view unexplained). Both get weight 0,
+    every other pixel 1.
+    """
+    fg = masks > 0.5
+    hull = others_hull(masks, mvp, ortho_scale, grid)
+    missing = torch.zeros_like(fg)
+    if coarse_masks is not None:
+        coarse = coarse_masks > 0.5
+        core = erode(coarse, inset_px) & erode(hull, inset_px) & ~_grow(fg, inset_px)
+        missing = _grow(core, 2 * inset_px) & ~fg & coarse
+        if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
+            hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
+    extra = fg & ~_grow(hull, tolerance_px)
+    weights = (~(extra | missing)).to(masks.dtype)
+    return Consistency(weights, extra, missing, hull)
+
+
+# --------------------------------------------------------------------------- coarse silhouette band
+def outline_distance(coarse_masks: torch.Tensor) -> torch.Tensor:
+    """(6, H, W) distance in pixels from each pixel to the outline of the coarse silhouette
+    (``coarse_masks`` > 0.5), inside and outside alike (scipy's exact Euclidean transform)."""
+    from scipy.ndimage import distance_transform_edt
+
+    fg = (coarse_masks > 0.5).cpu().numpy()
+    out = np.stack([np.where(f, distance_transform_edt(f), distance_transform_edt(~f)) for f in fg])
+    return torch.as_tensor(out, dtype=coarse_masks.dtype, device=coarse_masks.device)
+
+
+@torch.no_grad()
+def band_weights(masks: torch.Tensor, coarse_masks: torch.Tensor, band_px: float) -> torch.Tensor:
+    """(6, H, W): 1 where the target mask agrees with the coarse silhouette; where they disagree,
+    1 within ``band_px`` of the coarse outline, then exp(−(d − band)/band) with the distance d."""
+    d = outline_distance(coarse_masks)
+    agree = (masks > 0.5) == (coarse_masks > 0.5)
+    far = torch.exp(-(d - band_px).clamp_min(0) / max(band_px, 1e-6))
+    return torch.where(agree, torch.ones_like(far), far)
+
+
+# --------------------------------------------------------------------------- iteratively reweighted
+def box_blur(x: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, H, W) mean over a (2r + 1)² square (zeros outside)."""
+    if radius <= 0:
+        return x.clone()
+    k = 2 * radius + 1
+    return tf.avg_pool2d(x[:, None], k, stride=1, padding=radius, count_include_pad=True)[:, 0]
+
+
+@torch.no_grad()
+def residual_weights(
+    pred: torch.Tensor, target: torch.Tensor, scale: float = 0.3, radius: int = 2, view_floor: float = 0.25
+) -> torch.Tensor:
+    """(6, H, W) confidence from the residual of ``pred`` vs ``target`` ((6, H, W, 4) [n·m, m]).
+
+    Per pixel: r = |Δmask| + mean |Δn|, averaged over a (2·``radius`` + 1)² square (one noisy pixel
+    is not a fault, a region is), weight 1 / (1 + (r/``scale``)²) (Cauchy, as IRLS for a robust
+    loss). Per view: the median of the six views' mean r over their foreground, divided by this
+    view's (at most 1, at least ``view_floor``): a view that disagrees with the mesh more than the
+    others counts less. The product of the two."""
+    d = (pred - target).abs()
+    r = box_blur(d[..., 3] + d[..., :3].mean(-1), radius)
+    pixel = 1.0 / (1.0 + (r / max(scale, 1e-6)) ** 2)
+    fg = (pred[..., 3] > 0.5) | (target[..., 3] > 0.5)
+    per_view = (r * fg).flatten(1).sum(1) / fg.flatten(1).sum(1).clamp_min(1)
+    view = ((per_view.median() + 1e-3) / (per_view + 1e-3)).clamp(view_floor, 1.0)  # all 1 when none errs
+    return pixel * view[:, None, None]
+
+
+# --------------------------------------------------------------------------- per-view normal rotation
+@torch.no_grad()
+def normal_rotations(pred: torch.Tensor, target: torch.Tensor, inset_px: int = 2) -> torch.Tensor:
+    """(6, 3, 3) per view, the rotation R that best maps the target's normals onto the render's,
+    R·t ≈ p in least squares (Kabsch: the SVD of Σ p tᵀ, a proper rotation) over the pixels both
+    ``pred`` and ``target`` ((6, H, W, 4) [n·m, m]) cover, ``inset_px`` inside both outlines.
+    A generator's views are each a little rotated (perturb.py's ``rotate``); the shape's detail
+    the render lacks averages out over a view. Identity for a view with under 16 such pixels."""
+    both = erode((pred[..., 3] > 0.5) & (target[..., 3] > 0.5), inset_px)
+    p = pred[..., :3] / pred[..., 3:].clamp_min(1e-6)
+    t = target[..., :3] / target[..., 3:].clamp_min(1e-6)
+    out = torch.eye(3, dtype=pred.dtype, device=pred.device).repeat(len(pred), 1, 1)
+    for i in range(len(pred)):
+        if int(both[i].sum()) < 16:
+            continue
+        m = p[i][both[i]].double().t() @ t[i][both[i]].double()  # Σ p tᵀ
+        u, _, vt = torch.linalg.svd(m)
+        d = torch.sign(torch.det(u @ vt))
+        out[i] = (u @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ vt).to(pred.dtype)
+    return out
+
+
+def rotation_degrees(rot: torch.Tensor) -> list[float]:
+    """Each (3, 3) rotation's angle in degrees."""
+    cos = ((torch.diagonal(rot, dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return torch.rad2deg(torch.acos(cos)).tolist()
+
+
+# --------------------------------------------------------------------------- warp-tolerant comparison
+def gaussian_kernel(sigma: float) -> torch.Tensor:
+    """1-D normalised Gaussian of ``sigma`` pixels, radius ⌈2σ⌉."""
+    r = max(1, math.ceil(2 * sigma))
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, H, W, C) image low-passed by a separable Gaussian of ``sigma`` pixels (zeros outside),
+    differentiable; ``sigma`` <= 0 returns the image itself."""
+    if sigma <= 0:
+        return img
+    k = gaussian_kernel(sigma).to(img)
+    r = (len(k) - 1) // 2
+    b, h, w, c = img.shape
+    x = img.permute(0, 3, 1, 2).reshape(b * c, 1, h, w)
+    x = tf.conv2d(x, k.view(1, 1, 1, -1), padding=(0, r))
+    x = tf.conv2d(x, k.view(1, 1, -1, 1), padding=(r, 0))
+    return x.view(b, c, h, w).permute(0, 2, 3, 1)
+
+
+def resample(weights: torch.Tensor, resolution: int) -> torch.Tensor:
+    """(6, H, W) weights at ``resolution``² (area mean down, bilinear up), as ``RefineTargets.image``."""
+    if weights.shape[-1] == resolution:
+        return weights
+    mode = "area" if resolution < weights.shape[-1] else "bilinear"
+    return tf.interpolate(weights[:, None], size=(resolution, resolution), mode=mode)[:, 0]

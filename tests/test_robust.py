@@ -1,0 +1,157 @@
+"""Robust stage 3 (refine/robust.py): cross-view mask consistency, the coarse silhouette band, IRLS
+weights, the warp-tolerant blur, and a short refinement under a background blob."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from meshrefine_core.job.cameras import CameraRig
+from meshrefine_core.job.errors import InputError
+from meshrefine_core.refine import RefineParams, RefineTargets, refine_mesh, render_targets
+from meshrefine_core.refine import perturb as P
+from meshrefine_core.refine import robust as R
+
+RES = 128
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest
+
+
+def _ellipsoid(sub: int = 4, axes=(0.45, 0.3, 0.25)):
+    m = trimesh.creation.icosphere(sub)
+    return np.asarray(m.vertices) * np.asarray(axes), np.asarray(m.faces)
+
+
+@pytest.fixture(scope="module")
+def case():
+    v, f = _ellipsoid()
+    rig = CameraRig.fit(v)
+    normals, masks = render_targets(v, f, rig, RES)
+    vc, fc = _ellipsoid(2, (0.44, 0.31, 0.24))  # a coarse mesh a little off the truth
+    coarse = render_targets(vc, fc, rig, RES)[1]
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    return {"gt": (v, f), "rig": rig, "normals": normals, "masks": masks, "coarse": coarse, "mvp": mvp}
+
+
+def _consistency(case, masks):  # the pixel lengths refine_mesh uses at 128² (scaled from 256²)
+    return R.mask_consistency(masks, case["mvp"], case["rig"].ortho_scale, case["coarse"], 0, 1, 2)
+
+
+def test_clean_masks_keep_full_weight(case):
+    own = R.mask_consistency(case["masks"], case["mvp"], case["rig"].ortho_scale, case["masks"])
+    assert bool((own.weights == 1).all())  # the truth's own silhouettes as the coarse renders
+    c = _consistency(case, case["masks"])  # a coarser mesh's silhouettes, a pixel or two off
+    fg = case["masks"] > 0.5
+    assert float(c.weights[fg].mean()) >= 0.99 and float(c.weights.mean()) >= 0.995
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_consistency_flags_a_blob_and_a_dropped_part(case, seed):
+    n, m = case["normals"], case["masks"]
+    before = m.clone()
+    for kind in ("mask-blob", "mask-drop"):
+        out = P.perturb(n, m, kind, seed)
+        region = out.faults[0].regions
+        c = _consistency(case, out.masks)
+        flagged = c.weights < 1
+        caught = float((flagged & region).sum()) / float(region.sum())
+        false = float((flagged & ~region & (out.masks > 0.5)).sum()) / float((out.masks > 0.5).sum())
+        assert caught > 0.7, (kind, caught)
+        assert false < 0.01, (kind, false)
+        assert (c.extra if kind == "mask-blob" else c.missing)[region].float().mean() > 0.7
+    assert torch.equal(m, before)  # inputs unmodified
+
+
+def test_shares_name_the_faulty_view(case):
+    out = P.perturb(case["normals"], case["masks"], "mask-blob", 0)
+    (view,) = out.faults[0].views
+    extra, missing = _consistency(case, out.masks).shares(out.masks)
+    assert max(range(6), key=extra.__getitem__) == view and extra[view] > 0.03
+    assert max(missing) < 0.005
+
+
+def test_the_hull_needs_the_rigs_views(case):
+    tilted = case["mvp"].clone()
+    tilted[0, 0, 2] = 0.3  # a camera that sees height in its columns: not an elevation-0 view
+    with pytest.raises(ValueError, match="elevation 0"):
+        R.others_hull(case["masks"], tilted, case["rig"].ortho_scale)
+
+
+def test_band_weights(case):
+    m, coarse = case["masks"], case["coarse"]
+    assert bool((R.band_weights(m, m, 4.0) == 1).all())
+    out = P.perturb(case["normals"], m, "mask-blob", 1)
+    w = R.band_weights(out.masks, m, 2.0)
+    d = R.outline_distance(m)
+    region = out.faults[0].regions
+    assert bool((w[~region] == 1).all())  # agreement everywhere else
+    far, near = region & (d > 8), region & (d <= 2)
+    assert float(w[far].max()) < 0.1 and bool((w[near] == 1).all())
+    assert float(R.band_weights(m, coarse, 4.0)[m > 0.5].mean()) > 0.99  # a coarse mesh a bit off: kept
+
+
+def test_residual_weights(case):
+    img = torch.cat([case["normals"] * case["masks"][..., None], case["masks"][..., None]], -1)
+    assert torch.allclose(R.residual_weights(img, img), torch.ones(6, RES, RES))
+    bad = img.clone()
+    bad[2, 40:60, 40:60, 3] = 1 - bad[2, 40:60, 40:60, 3]  # a block of wrong mask in view 2
+    w = R.residual_weights(img, bad)
+    assert float(w[2, 45:55, 45:55].max()) < 0.2  # the block is distrusted
+    assert float(w[2].mean()) < float(w[0].mean())  # and so, a little, is its view
+    assert float(w[0].min()) == 1.0 and torch.equal(bad[0], img[0])
+
+
+def test_blur_is_linear_differentiable_and_keeps_the_mean():
+    x = torch.zeros(1, 32, 32, 4)
+    x[0, 14:18, 13:17] = 1.0
+    x.requires_grad_(True)
+    y = R.blur(x, 1.5)
+    assert abs(float(y.detach().sum()) - float(x.detach().sum())) < 1e-3 and float(y.detach().max()) < 0.7
+    y.sum().backward()
+    assert torch.allclose(x.grad[0, 8:24, 8:24], torch.ones(16, 16, 4), atol=1e-5)
+    assert R.blur(x, 0) is x
+    w = torch.rand(6, 64, 64)
+    assert R.resample(w, 32).shape == (6, 32, 32) and torch.allclose(R.resample(w, 32).mean(), w.mean(), atol=1e-5)
+
+
+def test_params_switch_the_options():
+    p = RefineParams()
+    assert not p.consistency and p.sil_band_px == 0 and p.irls_every == 0 and p.warp_blur_px == 0
+    q = RefineParams.from_params({"consistency": True, "irls_every": 25, "sil_band_px": 3})
+    assert q.consistency and q.irls_every == 25
+    with pytest.raises(InputError, match="refine.consistency"):
+        RefineParams.from_params({"consistency": "yes"})
+    with pytest.raises(InputError, match="refine.irls_scale"):
+        RefineParams.from_params({"irls_scale": 0})
+
+
+def _short(**kw) -> RefineParams:
+    base = dict(iters=200, coarse_resolution=64, edge_len_lims=(0.02, 0.15), snapshot_every=0, log_every=50)
+    return RefineParams.from_params({**base, **kw})
+
+
+def test_a_short_refine_under_a_blob_stays_closer_with_the_robust_options(case):
+    # a large background blob in views 1 and 5 (the 45° views, which no opposite view contradicts),
+    # from a coarse mesh on the truth: the plain refinement grows a bump toward it
+    v, f = case["gt"]
+    blob = P.PerturbParams(mask_blob=P.MaskBlobParams(views=(2, 2), area=(0.15, 0.2)))
+    targets, faults = RefineTargets(case["normals"], case["masks"]).with_faults("mask-blob", 9, blob)
+    assert faults[0].views == (1, 5)
+    before = targets.masks.clone()
+    vc, fc = _ellipsoid(3)
+    gt = cKDTree(trimesh.sample.sample_surface(trimesh.Trimesh(v, f), 20000, seed=0)[0])
+
+    def worst(params):
+        vr, fr, log = refine_mesh(vc, fc, targets, case["rig"], params)
+        pts = trimesh.sample.sample_surface(trimesh.Trimesh(vr, fr), 20000, seed=1)[0]
+        return float(np.percentile(gt.query(pts)[0], 99)), log
+
+    plain, _ = worst(_short())
+    robust, log = worst(_short(consistency=True, sil_band_px=4.0))
+    assert robust < 0.5 * plain and robust < 0.015, (robust, plain)
+    record = next(r["consistency"] for r in log if "consistency" in r)
+    assert record["extra"][5] > 0.05 and max(record["missing"]) < 0.01
+    assert torch.equal(targets.masks, before)
