@@ -162,8 +162,7 @@ def refine_mesh(
     log: list[dict] = []
     if repair.changed:
         log.append({"step": 0, "repair": asdict(repair)})
-    if trust_log:
-        log.append({"step": 0, "consistency": trust_log})
+    record: dict = {"consistency": trust_log} if trust_log else {}  # goes into the last log row
     switch = next((i for i in range(1, p.iters) if res_at(i) != res_at(0)), 0)
 
     def aligned(tg: RefineTargets, step: int) -> RefineTargets:
@@ -172,7 +171,7 @@ def refine_mesh(
             now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)
             img = tg.image(full_res)
             rot = normal_rotations(now, img if weights is None else img * resample(weights, full_res)[..., None])
-        log.append({"step": step, "normal_rotation_deg": [round(x, 3) for x in rotation_degrees(rot)]})
+        record.setdefault("normal_rotation_deg", []).append([round(x, 3) for x in rotation_degrees(rot)])
         return RefineTargets(torch.einsum("vij,vhwj->vhwi", rot, tg.normals), tg.masks)
 
     t0 = time.perf_counter()
@@ -275,6 +274,7 @@ def refine_mesh(
 
     if p.iters == 0:
         emit(0, {})
+    log[-1].update(record)
     v_out = opt.vertices.detach().cpu().numpy().astype(np.float64)
     f_out = opt.faces.cpu().numpy().astype(np.int64)
     if p.untangle_rounds > 0 and p.iters > 0:

@@ -59,16 +59,17 @@ class RefineParams(Params):
     untangle_rounds: int = bounded(20, 0, 1000)
     # robustness to faulty views (refine/robust.py, docs/refine.md "Robustness to faulty views"):
     # per-view, per-pixel weights on both images of the loss, computed at the start (IRLS: every
-    # ``irls_every`` steps)
+    # ``irls_every`` steps). On by default: what the benchmark found to help under faulty views
+    # without costing clean runs or time (consistency, sil_band_px, align_normals)
     #: cross-view consistency of the masks: weight 0 on mask pixels outside the other views' visual
     #: hull, and on background the other views' hull and the coarse mesh's render both call object
-    consistency: bool = False
+    consistency: bool = True
     #: ... within this many pixels (of a 256² view) of the hull / inside the outlines
     consistency_tolerance_px: int = bounded(1, 0, 64)
     consistency_inset_px: int = bounded(3, 0, 64)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)
-    sil_band_px: float = bounded(0.0, 0, 1000)
+    sil_band_px: float = bounded(4.0, 0, 1000)
     #: iteratively reweighted: every this many steps (0: off), per-pixel Cauchy weights of the
     #: blurred residual (scale ``irls_scale``) times per-view weights (median view error over the
     #: view's), from ``irls_start`` of the steps on
@@ -78,7 +79,7 @@ class RefineParams(Params):
     #: per-view rotation of the target normals: each view's normals are rotated onto the render's
     #: (least squares over the foreground, refine/robust.py ``normal_rotations``): the coarse mesh's
     #: at the start, the current mesh's at the switch to full resolution
-    align_normals: bool = False
+    align_normals: bool = True
     #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
     #: 256² view) during the full-resolution steps (0: off)
     warp_blur_px: float = bounded(0.0, 0, 16)

@@ -142,8 +142,9 @@ def mask_consistency(
     off the truth flags nothing) is inside both the coarse silhouette and the other views' hull
     (:func:`others_hull`), grown back to the outline. *Extra*: mask pixels of view i farther than
     ``tolerance_px`` from the hull of the other views' masks with their missing parts filled in (else
-    a leg one view lacks would make the leg of the opposite view unexplained). Both get weight 0,
-    every other pixel 1.
+    a leg one view lacks would make the leg of the opposite view unexplained), and, with
+    ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part the
+    check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
     """
     fg = masks > 0.5
     hull = others_hull(masks, mvp, ortho_scale, grid)
@@ -155,6 +156,8 @@ def mask_consistency(
         if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
     extra = fg & ~_grow(hull, tolerance_px)
+    if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
+        extra &= ~_grow(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
     weights = (~(extra | missing)).to(masks.dtype)
     return Consistency(weights, extra, missing, hull)
 
