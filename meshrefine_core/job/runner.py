@@ -130,7 +130,9 @@ for _s in [
         inputs=[*_views("rgb", "multiview"), *_views("mask", "render")],
         outputs=_views("mask", "multiview"),
         depends=["multiview", "render"],
+        optional_inputs=["cameras.json"],  # the cross-view consistency record needs the rig (skipped without)
         param_keys=["models"],
+        version="2",  # 2: that record (refine/robust.py)
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -141,6 +143,7 @@ for _s in [
         outputs=["refine/refined.ply"],
         depends=["masks", "multiview"],
         param_keys=["seed"],
+        version="2",  # 2: robust weights (consistency, silhouette band, normal alignment) on by default
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),
