@@ -276,12 +276,19 @@ def warmup_event(line: str) -> dict:
 
 @dataclass
 class Step:
-    """One command of a :class:`Task`; ``then`` runs in the task's thread after it succeeded."""
+    """One command of a :class:`Task`; ``before(env)`` runs in the task's thread first, ``then()``
+    after it succeeded."""
 
     command: list[str]
     parse: Callable[[list[str], int], StepResult]
     env: dict | None = None
     then: Callable[[], None] | None = None
+    before: Callable[[dict], None] | None = None
+
+
+def pip_step(command: list[str], then: Callable[[], None] | None = None) -> Step:
+    """A :func:`pip_command` as a step: pip bootstrapped first where Blender's Python lacks it."""
+    return Step(command, parse_pip_output, then=then, before=lambda env: ensure_pip(command[0], env))
 
 
 class Task:
@@ -309,8 +316,8 @@ class Task:
             env = dict(os.environ if step.env is None else step.env, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
             first = len(self._lines)
             try:
-                if step.parse is parse_pip_output:
-                    ensure_pip(step.command[0], env)
+                if step.before is not None:
+                    step.before(env)
                 proc = subprocess.Popen(
                     step.command,
                     stdout=subprocess.PIPE,

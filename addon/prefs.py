@@ -231,17 +231,16 @@ class MESHREFINE_OT_install_deps(bpy.types.Operator):
             return {"CANCELLED"}
         version, flavour = ".".join(map(str, sys.version_info[:3])), prefs.flavour  # the thread never reads bpy
         steps = [
-            deps.Step(cmd, deps.parse_pip_output, then=lambda: deps.write_stamp(target, reqs, flavour, version)),
-            warmup_step(prefs),
+            deps.pip_step(cmd, then=lambda: deps.write_stamp(target, reqs, flavour, version)),
+            warmup_step(worker_config(prefs)),
         ]
         return start_task(deps.Task(steps), "installing dependencies", self.report)
 
 
-def warmup_step(prefs):
-    """``meshrefine warmup`` with the worker's interpreter and environment (compiles the CPU kernels)."""
+def warmup_step(cfg):
+    """``meshrefine warmup`` with the worker's interpreter and environment ``cfg`` (compiles the CPU kernels)."""
     from .worker_client import build_env
 
-    cfg = worker_config(prefs)
     return deps.Step(deps.warmup_command(cfg.python), deps.parse_warmup_output, env=build_env(cfg))
 
 
@@ -313,7 +312,7 @@ class MESHREFINE_OT_check_setup(bpy.types.Operator):
             SETUP_REPORT.append((res.ok, res.report()))
 
         # every module is there: compile the CPU kernels now (seconds when they are already cached)
-        return start_task(deps.Task([warmup_step(prefs)]), "compiling the CPU kernels", self.report, kernels_done)
+        return start_task(deps.Task([warmup_step(cfg)]), "compiling the CPU kernels", self.report, kernels_done)
 
 
 class MESHREFINE_OT_remove_deps(bpy.types.Operator):

@@ -462,9 +462,7 @@ def test_pip_install_from_a_local_wheel_then_warmup(tmp_path):
     env = build_env(WorkerConfig(core_parent=str(ROOT), deps_dir=str(target)))
     task = deps.Task(
         [
-            deps.Step(
-                cmd, deps.parse_pip_output, then=lambda: deps.write_stamp(str(target), ["mr-tiny-pkg"], "CPU", "3.11")
-            ),
+            deps.pip_step(cmd, then=lambda: deps.write_stamp(str(target), ["mr-tiny-pkg"], "CPU", "3.11")),
             deps.Step(deps.warmup_command(sys.executable), deps.parse_warmup_output, env=env),
         ]
     )
@@ -479,10 +477,7 @@ def test_pip_install_from_a_local_wheel_then_warmup(tmp_path):
 
     bad = deps.Task(
         [
-            deps.Step(
-                deps.pip_command(sys.executable, str(target), ["mr-no-such-pkg"], extra_args=local),
-                deps.parse_pip_output,
-            ),
+            deps.pip_step(deps.pip_command(sys.executable, str(target), ["mr-no-such-pkg"], extra_args=local)),
             deps.Step(deps.warmup_command(sys.executable), deps.parse_warmup_output, env=env),
         ]
     ).run()
