@@ -220,10 +220,14 @@ def _pixel_grid(h: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     return cols, rows
 
 
-def dilate(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
-    """(..., H, W) bool grown by ``radius`` pixels (square neighbourhood)."""
+def dilate(region: torch.Tensor, radius: int = 1, rows_only: bool = False) -> torch.Tensor:
+    """(..., H, W) bool grown by ``radius`` pixels (square neighbourhood, or along the rows only);
+    a new tensor, ``radius`` <= 0 a copy."""
+    if radius <= 0:
+        return region.clone()
     x = region.float().reshape(-1, 1, *region.shape[-2:])
-    y = tf.max_pool2d(x, 2 * radius + 1, stride=1, padding=radius)
+    size, pad = ((1, 2 * radius + 1), (0, radius)) if rows_only else (2 * radius + 1, radius)
+    y = tf.max_pool2d(x, size, stride=1, padding=pad)
     return (y > 0).reshape(region.shape)
 
 

@@ -39,20 +39,7 @@ def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
     return ~dilate(~region, radius) if radius > 0 else region.clone()
 
 
-def _grow(region: torch.Tensor, radius: int) -> torch.Tensor:
-    return dilate(region, radius) if radius > 0 else region.clone()
-
-
 # --------------------------------------------------------------------------- visual hull
-def _grow_rows(region: torch.Tensor, radius: int) -> torch.Tensor:
-    """(..., H, W) bool grown by ``radius`` pixels along the rows only."""
-    if radius <= 0:
-        return region.clone()
-    x = region.float().reshape(-1, 1, *region.shape[-2:])
-    y = tf.max_pool2d(x, (1, 2 * radius + 1), stride=1, padding=(0, radius))
-    return (y > 0).reshape(region.shape)
-
-
 def slice_columns(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
     """(B, grid²) image column of each point of a ``grid``² lattice filling the frame's square in the
     horizontal plane (side ``ortho_scale``, centred on the origin), in each view of ``mvp`` (B, 4, 4); −1 off
@@ -89,7 +76,7 @@ def others_hull(masks: torch.Tensor, mvp: torch.Tensor, ortho_scale: float, grid
     check_rig(mvp)
     b, h, w = masks.shape
     grid = grid or max(16, w // 2)
-    fg = _grow_rows(masks > 0.5, carve_px)
+    fg = dilate(masks > 0.5, carve_px, rows_only=True)
     rows = fg.any(2).sum(0) >= b - 1  # elsewhere no cell is inside b - 1 views
     fg = fg[:, rows]
     cols = slice_columns(mvp, ortho_scale, grid, w)  # (B, G²)
@@ -103,7 +90,7 @@ def others_hull(masks: torch.Tensor, mvp: torch.Tensor, ortho_scale: float, grid
     full = torch.zeros(b, h, w, dtype=torch.bool, device=masks.device)
     full[:, rows] = out[..., :w] > 0
     foot = max(1, math.ceil(0.75 * w / grid - 0.5))  # a cell seen at 45° is √2 cells wide
-    return _grow_rows(full, foot)
+    return dilate(full, foot, rows_only=True)
 
 
 @dataclass(frozen=True)
@@ -151,13 +138,13 @@ def mask_consistency(
     missing = torch.zeros_like(fg)
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
-        core = erode(coarse, inset_px) & erode(hull, inset_px) & ~_grow(fg, inset_px)
-        missing = _grow(core, 2 * inset_px) & ~fg & coarse
+        core = erode(coarse, inset_px) & erode(hull, inset_px) & ~dilate(fg, inset_px)
+        missing = dilate(core, 2 * inset_px) & ~fg & coarse
         if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
-    extra = fg & ~_grow(hull, tolerance_px)
+    extra = fg & ~dilate(hull, tolerance_px)
     if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
-        extra &= ~_grow(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
+        extra &= ~dilate(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
     weights = (~(extra | missing)).to(masks.dtype)
     return Consistency(weights, extra, missing, hull)
 
