@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser(
         "bench",
         parents=[common],
-        help="benchmarks (refine, render)",
+        help="benchmarks (refine, robust, render)",
         description="`bench refine [MESH ...]`: refinement quality and speed on the shared meshes; "
         "`bench render`: rasteriser forward/backward milliseconds.",
     )
@@ -257,8 +257,30 @@ def build_parser() -> argparse.ArgumentParser:
         "(comma-separated, applied in that order; docs/refine.md); the bare flag is rotate,noise",
     )
     br.add_argument("--perturb-seed", type=int, default=0, metavar="N", help="seed of the perturbations (default 0)")
+    br.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field (repeatable)"
+    )
     br.add_argument("--json", default=None, help="write results as JSON here")
     br.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_refine"))
+    bb = bsub.add_parser(
+        "robust",
+        parents=[common],
+        help="stage 3 under each fault of generated views, before/after the robust options",
+        description="A grid of `bench refine` runs: meshes x targets (clean, each perturbation kind, all) x seeds "
+        "x variants (before: robust options off; after: the defaults), in parallel processes; resumable "
+        "(cells already in --json are skipped); prints the summary table (docs/refine.md).",
+    )
+    bb.add_argument("meshes", nargs="*", help="meshes (default: the five packaged meshes)")
+    bb.add_argument("--iters", type=int, default=500)
+    bb.add_argument("--targets", default="clean,warp,rotate,noise,mask-drop,mask-blob,all", metavar="T[,T...]")
+    bb.add_argument("--seeds", default="0,1,2", metavar="S[,S...]")
+    bb.add_argument("--variants", default="before,after", metavar="V[,V...]")
+    bb.add_argument("--jobs", type=int, default=2, help="processes at a time, one thread each (default 2)")
+    bb.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field for every cell"
+    )
+    bb.add_argument("--json", default="robust.json", help="the rows (read first: its cells are not rerun)")
+    bb.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_robust"))
     bt = bsub.add_parser("render", parents=[common], help="rasteriser speed")
     bt.add_argument("--faces", type=int, default=20000)
     bt.add_argument("--resolution", type=int, default=256)

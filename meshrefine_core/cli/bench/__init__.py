@@ -1,4 +1,4 @@
-"""``meshrefine bench refine|render``: thin CLI wrappers over the benchmark functions."""
+"""``meshrefine bench refine|robust|render``: thin CLI wrappers over the benchmark functions."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import sys
 def cli_bench_refine(args: argparse.Namespace) -> int:
     from ...job.device import resolve_device
     from ...job.errors import EXIT_ERROR, EXIT_OK
+    from ...job.params import parse_overrides
+    from ...refine import RefineParams
     from .refine import bench_refine
 
     rows = bench_refine(
@@ -19,11 +21,30 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         device=resolve_device(args.device),
         perturb=args.perturb,
         perturb_seed=args.perturb_seed,
+        params=RefineParams.from_params(parse_overrides(args.set)),
     )
     failed = [r["mesh"] for r in rows if r.get("error")]
     if failed:
         print(f"{len(failed)} of {len(rows)} meshes failed: {', '.join(failed)}", file=sys.stderr)
     return EXIT_ERROR if failed else EXIT_OK
+
+
+def cli_bench_robust(args: argparse.Namespace) -> int:
+    from ...job.errors import EXIT_ERROR, EXIT_OK
+    from ...job.params import parse_overrides
+    from .robust import bench_robust
+
+    rows = bench_robust(
+        args.meshes or None,
+        targets=[t for t in args.targets.split(",") if t],
+        seeds=[int(s) for s in args.seeds.split(",") if s],
+        variants=[v for v in args.variants.split(",") if v],
+        iters=args.iters,
+        json_path=args.json,
+        jobs=args.jobs,
+        extra=parse_overrides(args.set),
+    )
+    return EXIT_ERROR if any(r.get("error") for r in rows) else EXIT_OK
 
 
 def cli_bench_render(args: argparse.Namespace) -> int:

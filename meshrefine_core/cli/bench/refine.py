@@ -19,7 +19,6 @@ its masks. Each row records the kinds, the seed and every fault's views and area
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -386,43 +385,3 @@ JSON_KEYS = (
     "threads",
     "params",
 )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m meshrefine_core.cli.bench.refine``: ``meshrefine bench refine`` with refinement
-    parameters (``--set consistency=true --set sil_band_px=4``: any :class:`RefineParams` field), to
-    compare variants of stage 3 on one protocol."""
-    import argparse
-
-    from ...job.errors import EXIT_ERROR, EXIT_OK
-    from ...job.params import parse_overrides
-    from ...refine import RefineParams
-
-    ap = argparse.ArgumentParser(prog="python -m meshrefine_core.cli.bench.refine", description=main.__doc__)
-    ap.add_argument("meshes", nargs="*")
-    ap.add_argument("--iters", type=int, default=2000)
-    ap.add_argument("--coarse", default="decimate", choices=["decimate", "hull"])
-    ap.add_argument("--perturb", default=None, metavar="KIND[,KIND...]")
-    ap.add_argument("--perturb-seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a RefineParams field")
-    ap.add_argument("--json", default=None)
-    args = ap.parse_args(argv)
-    try:
-        params = RefineParams.from_params(parse_overrides(args.set))
-        rows = bench_refine(
-            args.meshes or None,
-            args.iters,
-            args.coarse,
-            args.json,
-            params,
-            perturb=args.perturb,
-            perturb_seed=args.perturb_seed,
-        )
-    except MeshRefineError as e:
-        print(f"error: {e.message} ({e.hint})", file=sys.stderr)
-        return EXIT_ERROR
-    return EXIT_ERROR if any(r.get("error") for r in rows) else EXIT_OK
-
-
-if __name__ == "__main__":
-    sys.exit(main())
