@@ -51,6 +51,7 @@ PROBE_MODULES = [
     "diffusers",
     "transformers",
     "accelerate",
+    "peft",
     "huggingface_hub",
     "meshrefine_core",
 ]

@@ -106,6 +106,7 @@ class VIEW3D_PT_meshrefine_controls(_Base, bpy.types.Panel):
         s = context.scene.meshrefine
         col = self.layout.column()
         col.prop(s, "single_control", slider=True)
+        col.prop(s, "single_preset", expand=True)
         col.prop(s, "multiview_control", slider=True)
         col.prop(s, "iterations")
         col.prop(s, "texture")

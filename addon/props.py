@@ -34,6 +34,15 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         precision=0,
         description="Share of stage 1's denoising steps guided by the coarse depth (100% follows the shape closely)",
     )
+    single_preset: EnumProperty(
+        name="Image preset",
+        default="standard",
+        description="How stage 1 makes the image ('Preview image', 'Run all')",
+        items=[
+            ("standard", "Standard", "Stable Diffusion 1.5 in 20 steps with guidance 7.5: the final image"),
+            ("fast", "Fast", "LCM-LoRA in 4 steps without guidance: a quick preview (about 1/10 of the denoising)"),
+        ],
+    )
     multiview_control: FloatProperty(
         name="Multi-view control",
         subtype="PERCENTAGE",

@@ -77,7 +77,7 @@ def job_params(settings, prefs) -> dict:
         "negative_prompt": settings.negative_prompt,
         "seed": int(settings.seed),
         "device": device,
-        "single": {"control_fraction": round(settings.single_control / 100.0, 4)},
+        "single": {"control_fraction": round(settings.single_control / 100.0, 4), "preset": settings.single_preset},
         "multiview": {"control_fraction": round(settings.multiview_control / 100.0, 4)},
         "refine": {"iters": int(settings.iterations)},
     }

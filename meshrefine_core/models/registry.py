@@ -40,6 +40,9 @@ WEIGHT_NAMES = (
     "diffusion_pytorch_model.bin",
 )
 
+#: The file name of a LoRA in diffusers' format (``save_lora_weights`` / ``load_lora_weights``).
+LORA_WEIGHTS = "pytorch_lora_weights.safetensors"
+
 
 @dataclass(frozen=True)
 class Component:
@@ -135,6 +138,17 @@ MODELS: dict[str, ModelSpec] = {
             1.45,
             components=(Component("", classes=("ControlNetModel",)),),
             download_patterns=("config.json",),
+        ),
+        ModelSpec(
+            "lcm-lora-sd15",
+            "LCM-LoRA for SD 1.5: the fast single-view preview in 4 steps (single.preset = fast)",
+            "single",
+            "latent-consistency/lcm-lora-sdv1-5",
+            "openrail++",
+            0.135,
+            extra_files=(LORA_WEIGHTS,),
+            download_patterns=(LORA_WEIGHTS,),
+            note="a LoRA in diffusers' format, loaded onto sd15 with load_lora_weights (needs peft)",
         ),
         ModelSpec(
             "wonder3d",
@@ -283,11 +297,14 @@ def check_folder(spec: ModelSpec, folder: str | Path) -> Path:
     if not folder.is_dir():
         raise ModelError(f"model {spec.describe()}: {folder} is not a folder", how)
     for alt in spec.extra_files:
-        if _first_existing(folder, alt) is None:
+        found_file = _first_existing(folder, alt)
+        if found_file is None:
             raise ModelError(
                 f"model {spec.describe()}: {folder} is incomplete, {alt.replace('|', ' or ')} is missing",
                 f"{how}, or fix the folder",
             )
+        if found_file.suffix == ".safetensors":  # a weights file of its own (a LoRA)
+            _check_safetensors(found_file, spec)
     for comp in spec.components:
         sub = folder / comp.folder if comp.folder else folder
         cfg = sub / comp.config

@@ -8,22 +8,32 @@ steps (:func:`.control.control_steps`). Diffusers calls a ControlNet on every st
 its output by 0 outside that range; :class:`ScheduledControlNet` skips the computation there
 instead (same result, less work). The stage around it (job files, the object's mask) is
 stages/single.py.
+
+Presets (:data:`PRESETS`): ``standard`` runs the parameters as given; ``fast`` is the 4-step
+preview: the public LCM-LoRA (registry model ``lcm-lora-sd15``) on the same UNet, diffusers'
+``LCMScheduler`` and guidance 1 (no classifier-free guidance, so one UNet pass per step; the
+LoRA's model card asks for guidance off or 1-2). The LoRA is attached once to the cached pipeline
+(:func:`attach_lcm_lora`) and switched on or off per call, so both presets share one copy of SD 1.5.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import torch
 from diffusers import ControlNetModel
 
-from ..job.errors import ModelError
+from ..job.errors import InputError, ModelError
 from ..models.loading import LoadOptions, cached, load_pretrained, make_generator, place_pipeline, resolve_dtype
-from ..models.registry import ModelSettings, resolve_all
+from ..models.registry import LORA_WEIGHTS, ModelSettings, resolve, resolve_all
 
 SCHEDULERS = ("unipc", "ddim", "pndm", "euler_a", "dpm")
+PRESETS = ("standard", "fast")
+LCM_LORA = "lcm-lora-sd15"  # the registry's name of the LCM-LoRA (models/registry.py)
+LCM_ADAPTER = "lcm"  # its adapter name inside the pipeline
 
 
 class ScheduledControlNet(ControlNetModel):
@@ -72,6 +82,28 @@ class Generation(Protocol):
     control_fraction: float  # share of the denoising steps that use the depth (control_guidance_end)
     resolution: int
     scheduler: str
+    preset: str  # "standard" or "fast" (PRESETS)
+    fast_steps: int  # the fast preset's steps
+    fast_guidance_scale: float  # the fast preset's CFG scale (1 = none)
+
+
+@dataclass(frozen=True)
+class Denoising:
+    """What one run denoises with, after the preset: steps, CFG scale, scheduler, whether the LCM-LoRA is on."""
+
+    steps: int
+    guidance_scale: float
+    scheduler: str
+    lora: bool
+
+    @classmethod
+    def of(cls, p: Generation) -> "Denoising":
+        preset = getattr(p, "preset", "standard")
+        if preset == "fast":
+            return cls(int(p.fast_steps), float(p.fast_guidance_scale), "lcm", True)
+        if preset != "standard":
+            raise InputError(f"unknown single-view preset {preset!r}", f"use one of {', '.join(PRESETS)}")
+        return cls(int(p.steps), float(p.guidance_scale), p.scheduler, False)
 
 
 # --------------------------------------------------------------------------- images in and out
@@ -96,6 +128,7 @@ def _scheduler(name: str, config):
         DDIMScheduler,
         DPMSolverMultistepScheduler,
         EulerAncestralDiscreteScheduler,
+        LCMScheduler,
         PNDMScheduler,
         UniPCMultistepScheduler,
     )
@@ -106,6 +139,7 @@ def _scheduler(name: str, config):
         "pndm": PNDMScheduler,
         "euler_a": EulerAncestralDiscreteScheduler,
         "dpm": DPMSolverMultistepScheduler,
+        "lcm": LCMScheduler,  # only with the LCM-LoRA (the fast preset)
     }[name]
     return cls.from_config(config)
 
@@ -137,10 +171,22 @@ def _check_pair(sd_path, cn_path) -> None:
             )
 
 
-def load_single_view_pipeline(models_params: dict | None, device: str = "cpu", log=lambda m: None):
+def load_single_view_pipeline(
+    models_params: dict | None, device: str = "cpu", log=lambda m: None, preset: str = "standard"
+):
     """SD 1.5 + depth ControlNet as a ``StableDiffusionControlNetPipeline`` on ``device``, with the
     ``models`` parameters' dtype and memory options; cached (models/loading.py), so a rerun in one
-    process does not reload."""
+    process does not reload. ``preset`` ``fast`` also attaches the LCM-LoRA (:func:`attach_lcm_lora`)."""
+    if preset not in PRESETS:
+        raise InputError(f"unknown single-view preset {preset!r}", f"use one of {', '.join(PRESETS)}")
+    if preset == "fast":  # both models' errors at once, before any loading
+        resolve_all(["sd15", "controlnet-depth", LCM_LORA], ModelSettings.from_params(models_params), log=log)
+    pipe = _base_pipeline(models_params, device, log)
+    return attach_lcm_lora(pipe, models_params, log) if preset == "fast" else pipe
+
+
+def _base_pipeline(models_params: dict | None, device: str, log):
+    """The cached SD 1.5 + depth ControlNet pipeline (no LoRA attached by this call)."""
     from diffusers import AutoencoderKL, StableDiffusionControlNetPipeline, UNet2DConditionModel
     from transformers import CLIPTextModel, CLIPTokenizer
 
@@ -167,6 +213,7 @@ def load_single_view_pipeline(models_params: dict | None, device: str = "cpu", l
             requires_safety_checker=False,
         )
         pipe.set_progress_bar_config(disable=True)
+        pipe._base_scheduler_config = pipe.scheduler.config  # each run's scheduler is made from it
         place_pipeline(pipe, opts, device)
         log(
             f"single: SD 1.5 from {sd.path} [{sd.origin}], depth ControlNet from {cn.path} [{cn.origin}] on {device} "
@@ -177,11 +224,54 @@ def load_single_view_pipeline(models_params: dict | None, device: str = "cpu", l
     return cached("single", key, build)
 
 
+def attach_lcm_lora(pipe, models_params: dict | None, log=lambda m: None):
+    """Load the LCM-LoRA (registry ``lcm-lora-sd15``: a LoRA in diffusers' format) into ``pipe`` as the
+    adapter :data:`LCM_ADAPTER` with diffusers' ``load_lora_weights``, once per pipeline and folder;
+    unfused, so :func:`generate` turns it on for the fast preset and off for the standard one. Returns ``pipe``."""
+    loc = resolve(LCM_LORA, ModelSettings.from_params(models_params), log=log)
+    if getattr(pipe, "_lcm_lora_path", None) == str(loc.path):
+        return pipe
+    if getattr(pipe, "_lcm_lora_path", None) is not None:  # another folder's LoRA: replace it
+        pipe.delete_adapters(LCM_ADAPTER)
+        pipe._lcm_lora_path = None
+    file = loc.path / LORA_WEIGHTS
+    t0 = time.perf_counter()
+    try:
+        pipe.load_lora_weights(str(loc.path), weight_name=LORA_WEIGHTS, adapter_name=LCM_ADAPTER)
+    except ImportError as e:
+        raise ModelError(f"cannot load the LoRA {file}: {e}", "install peft (pip install peft)") from e
+    except (ValueError, OSError, RuntimeError, KeyError, TypeError) as e:
+        first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+        raise ModelError(
+            f"model '{LCM_LORA}': cannot load the LoRA {file} onto SD 1.5: {first}",
+            f"the file is damaged or made for another base model; delete {loc.path} and get it again "
+            f"(`meshrefine models download {LCM_LORA}`)",
+        ) from e
+    pipe._lcm_lora_path = str(loc.path)
+    log(f"single: LCM-LoRA from {loc.path} [{loc.origin}] in {time.perf_counter() - t0:.1f} s")
+    return pipe
+
+
+def _switch_lora(pipe, on: bool) -> None:
+    """Turn the attached LCM-LoRA on or off; on without one attached is a ModelError."""
+    attached = getattr(pipe, "_lcm_lora_path", None) is not None
+    if on and not attached:
+        raise ModelError(
+            "the fast preset needs the LCM-LoRA, and this pipeline has none attached",
+            "load the pipeline with load_single_view_pipeline(..., preset='fast')",
+        )
+    if attached:
+        (pipe.enable_lora if on else pipe.disable_lora)()
+
+
 def generate(pipe, depth: np.ndarray, p: Generation, on_step=None) -> np.ndarray:
     """Run the ControlNet pipeline on control depth (H, W) in [0, 1]; returns (R, R, 3) float32 in [0, 1].
 
-    ``on_step(i, n)`` is called after each denoising step (it may raise :class:`Cancelled`)."""
-    pipe.scheduler = _scheduler(p.scheduler, pipe.scheduler.config)
+    ``on_step(i, n)`` is called after each denoising step (it may raise :class:`Cancelled`). The preset
+    (:class:`Denoising`) chooses steps, CFG scale, scheduler and whether the LCM-LoRA is on."""
+    d = Denoising.of(p)
+    _switch_lora(pipe, d.lora)
+    pipe.scheduler = _scheduler(d.scheduler, getattr(pipe, "_base_scheduler_config", pipe.scheduler.config))
     ctrl = control_tensor(depth, p.resolution)
 
     def callback(pipeline, i, t, kwargs):  # noqa: ARG001
@@ -199,8 +289,8 @@ def generate(pipe, depth: np.ndarray, p: Generation, on_step=None) -> np.ndarray
         image=ctrl,
         height=p.resolution,
         width=p.resolution,
-        num_inference_steps=int(p.steps),
-        guidance_scale=float(p.guidance_scale),
+        num_inference_steps=d.steps,
+        guidance_scale=d.guidance_scale,
         controlnet_conditioning_scale=scale,
         control_guidance_start=0.0,
         control_guidance_end=fraction,

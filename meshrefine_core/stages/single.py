@@ -1,7 +1,8 @@
 """The ``single`` stage: ``render/depth_start.png`` + the prompt → ``single/image.png``, ``single/mask.png``.
 
 The image comes from pipelines/single_view.py (SD 1.5 + depth ControlNet). ``single/image.png``
-is RGB, ``resolution``² (default 512); ``single/mask.png`` is the object's mask in that image
+is RGB, ``resolution``² (default 512), made with the ``preset``'s settings (``standard``, or ``fast``:
+the LCM-LoRA in ``fast_steps`` steps, pipelines/single_view.py); ``single/mask.png`` is the object's mask in that image
 (255 = object), made as follows (``mask`` parameter):
 
 - ``silhouette``: the start view's coarse silhouette (depth > 0) dilated by ``mask_dilate_px``; the
@@ -27,7 +28,7 @@ from ..job.images import read_depth_png, write_mask_png, write_rgb_png
 from ..job.params import Params, bounded, choice
 from ..pipelines import masks as seg
 from ..pipelines.control import control_steps
-from ..pipelines.single_view import SCHEDULERS, generate, load_single_view_pipeline, resize_plane
+from ..pipelines.single_view import PRESETS, SCHEDULERS, generate, load_single_view_pipeline, resize_plane
 from .masks import MaskParams
 
 MASK_METHODS = ("auto", "sam", "silhouette")
@@ -50,6 +51,10 @@ class SingleViewParams(Params):
     control_fraction: float = bounded(1.0, 0, 1)
     resolution: int = bounded(512, 64, 2048, help="a multiple of 64; 512 for SD 1.5")
     scheduler: str = choice("unipc", SCHEDULERS)
+    #: standard: the fields above; fast: the LCM-LoRA preview (fast_steps, fast_guidance_scale, LCM scheduler)
+    preset: str = choice("standard", PRESETS)
+    fast_steps: int = bounded(4, 1, 50)  # the LCM-LoRA works in 2-8 steps
+    fast_guidance_scale: float = bounded(1.0, 0, 100)  # 1 = no CFG (one UNet pass a step); its card: off or 1-2
     mask: str = choice("auto", MASK_METHODS)
     mask_dilate_px: int = bounded(2, 0, 64)
     min_sam_iou: float = bounded(0.5, 0, 1)
@@ -124,8 +129,10 @@ def run(ctx) -> dict:
         )
     models = ctx.globals.get("models") or {}
     ctx.check_cancel()
-    ctx.report(0, int(p.steps), "loading SD 1.5 + depth ControlNet")
-    pipe = load_single_view_pipeline(models, ctx.device, log=ctx.log)
+    steps = p.fast_steps if p.preset == "fast" else p.steps
+    what = " + LCM-LoRA" if p.preset == "fast" else ""
+    ctx.report(0, int(steps), f"loading SD 1.5 + depth ControlNet{what}")
+    pipe = load_single_view_pipeline(models, ctx.device, log=ctx.log, preset=p.preset)
     ctx.check_cancel()
 
     def on_step(i: int, n: int) -> None:
@@ -146,6 +153,7 @@ def run(ctx) -> dict:
         "denoise_seconds": round(seconds, 3),
         "control_steps": sum(control_steps(n, p.control_fraction)),
         "timesteps": n,
+        "preset": p.preset,
         "device": ctx.device,
         **mask_info,
     }

@@ -134,6 +134,49 @@ def save_tiny_controlnet(folder: str | Path, sd15_folder: str | Path | None = No
     return Path(folder)
 
 
+#: The UNet layers the tiny LoRA adapts: attention, feed-forward, the transformers' projections, the ResNet convs.
+LORA_TARGETS = (
+    "to_q",
+    "to_k",
+    "to_v",
+    "to_out.0",
+    "proj_in",
+    "proj_out",
+    "ff.net.0.proj",
+    "ff.net.2",
+    "conv1",
+    "conv2",
+)
+
+
+def save_tiny_lora(
+    folder: str | Path, sd15_folder: str | Path | None = None, rank: int = 4, seed: int = 4, scale: float = 0.5
+) -> Path:
+    """Write a random LoRA for the tiny SD 1.5 UNet in diffusers' LoRA format (``pytorch_lora_weights.safetensors``
+    by ``save_lora_weights``, as the LCM-LoRA's folder holds it); both LoRA matrices are random (``scale``), so
+    it changes the UNet's output (a fresh peft LoRA's up-matrices are zero)."""
+    from diffusers import StableDiffusionPipeline, UNet2DConditionModel
+    from peft import LoraConfig
+    from peft.utils import get_peft_model_state_dict
+
+    from ..models.registry import LORA_WEIGHTS
+
+    if sd15_folder is not None:
+        unet = UNet2DConditionModel.from_pretrained(sd15_folder, subfolder="unet")
+    else:
+        unet = tiny_sd15_components()["unet"]
+    unet.add_adapter(LoraConfig(r=rank, lora_alpha=rank, target_modules=list(LORA_TARGETS)))
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in unet.named_parameters():
+            if "lora_" in name:
+                p.copy_(torch.randn(p.shape, generator=gen) * scale)
+    StableDiffusionPipeline.save_lora_weights(
+        folder, unet_lora_layers=get_peft_model_state_dict(unet), weight_name=LORA_WEIGHTS, safe_serialization=True
+    )
+    return Path(folder)
+
+
 def tiny_sam(image_size: int = 128, seed: int = 2):
     """A SAM (ViT image encoder, prompt encoder, mask decoder) with 32 channels and its processor at ``image_size``."""
     from transformers import SamConfig, SamModel, SamProcessor
@@ -244,13 +287,14 @@ def shared_tiny_models(names: tuple[str, ...] = ("sd15", "controlnet-depth", "sa
 def build_tiny_models(models_dir: str | Path, names: list[str] | None = None) -> dict[str, Path]:
     """Write tiny stand-ins of the registry's models under ``models_dir/<name>/``; returns {name: folder}.
 
-    ``names`` defaults to every model this module can build (sd15, controlnet-depth, sam, clip), plus
+    ``names`` defaults to every model this module can build (sd15, controlnet-depth, lcm-lora-sd15, sam, clip), plus
     ``wonder3d`` and ``mv-controlnet`` through :func:`meshrefine_core.testing.wonder3d_tiny.make_tiny_wonder3d`.
     """
     root = Path(models_dir)
     builders = {
         "sd15": lambda f: save_tiny_sd15(f),
         "controlnet-depth": lambda f: save_tiny_controlnet(f, root / "sd15" if (root / "sd15").is_dir() else None),
+        "lcm-lora-sd15": lambda f: save_tiny_lora(f, root / "sd15" if (root / "sd15").is_dir() else None),
         "sam": save_tiny_sam,
         "clip": save_tiny_clip,
     }
