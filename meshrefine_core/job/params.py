@@ -262,8 +262,29 @@ class JobGlobals(Params):
     seed: int = bounded(0, 0, 2**63 - 1)
     device: str = "auto"
     start_azimuth_deg: float = bounded(0.0, -360, 360, help="the start view's azimuth; 0 = front, camera on -Y")
-    #: where models come from: {"dir": FOLDER} and/or per-model {"NAME": hub id or folder}
+    #: where models come from: {"dir": FOLDER} and/or per-model {"NAME": hub id or folder}; how they are
+    #: loaded (models/loading.py) and kept (``keep_gb``: :class:`ModelCacheParams`)
     models: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        ModelCacheParams.of(self.models)
+
+
+@dataclass
+class ModelCacheParams(Params):
+    """The ``models`` keys of the resident cache (job/cache.py); the block's other keys belong to
+    models/registry.py and models/loading.py."""
+
+    SECTION: ClassVar[str] = "models"
+
+    keep_gb: float | None = bounded(
+        None, 0, 4096, help="GB of loaded models kept between stages and requests; 0 = none; null = the worker's"
+    )
+
+    @classmethod
+    def of(cls, models: dict | None) -> "ModelCacheParams":
+        """This class's keys of a ``models`` block (the others are left to their owners)."""
+        return cls.from_params({k: v for k, v in (models or {}).items() if k in field_names(cls)})
 
 
 # --------------------------------------------------------------------------- --set

@@ -1,4 +1,5 @@
-"""The worker process: ``python -m meshrefine_core.worker JOB_DIR --stages a,b,...``.
+"""The worker process: ``python -m meshrefine_core.worker JOB_DIR --stages a,b,...`` (one run, then exit;
+``--serve`` is the resident worker of job/resident.py, which answers with these same lines).
 
 It runs stages of an existing job and prints one JSON object per line on stdout:
 
@@ -6,7 +7,8 @@ It runs stages of an existing job and prints one JSON object per line on stdout:
 - ``{"type": "progress", "stage", "step", "total", "message", "data"}``
 - ``{"type": "preview", "stage", "path"}`` (a file a UI may show now; absolute path)
 - ``{"type": "log", "level", "message"}``
-- ``{"type": "done", "stages": {name: "ran"|"skipped"}, "seconds"}``            exit code 0
+- ``{"type": "done", "stages": {name: "ran"|"skipped"}, "seconds", "models"}``  exit code 0
+  (``models``: what the run loaded, found loaded and released; see :func:`models_report`)
 - ``{"type": "error", "message", "hint", "kind", "traceback"}``                 exit code 1
 - ``{"type": "cancelled", "stage"}``                                            exit code 3
 
@@ -29,11 +31,13 @@ import sys
 import threading
 import time
 import traceback
+from dataclasses import dataclass, field, replace
 from typing import Any, TextIO
 
+from .cache import DEFAULT_KEEP_GB, RESIDENT, CacheStats
 from .device import resolve_device
 from .errors import EXIT_CANCELLED, EXIT_ERROR, EXIT_OK, Cancelled, MeshRefineError
-from .params import parse_overrides
+from .params import ModelCacheParams, parse_overrides
 from .progress import CancelToken, ProgressEvent
 
 
@@ -61,9 +65,27 @@ class Emitter:
                     self._on_broken()
 
     def progress(self, ev: ProgressEvent) -> None:
-        self("progress", stage=ev.stage, step=ev.step, total=ev.total, message=ev.message, data=ev.data)
-        if ev.preview:
-            self("preview", stage=ev.stage, path=os.path.abspath(ev.preview))
+        progress_lines(self, ev)
+
+
+class Tagged:
+    """An :class:`Emitter` whose every line also carries ``fields`` (the resident worker's request ``id``)."""
+
+    def __init__(self, emit: Emitter, **fields: Any):
+        self._emit, self._fields = emit, fields
+
+    def __call__(self, type_: str, **fields: Any) -> None:
+        self._emit(type_, **self._fields, **fields)
+
+    def progress(self, ev: ProgressEvent) -> None:
+        progress_lines(self, ev)
+
+
+def progress_lines(emit, ev: ProgressEvent) -> None:
+    """A progress event as its ``progress`` line, and a ``preview`` line when it names a file."""
+    emit("progress", stage=ev.stage, step=ev.step, total=ev.total, message=ev.message, data=ev.data)
+    if ev.preview:
+        emit("preview", stage=ev.stage, path=os.path.abspath(ev.preview))
 
 
 def command_of(raw: bytes) -> str | None:
@@ -123,31 +145,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    real_stdout = sys.stdout
-    sys.stdout = sys.stderr  # keep stray prints out of the protocol stream
-    cancel = CancelToken()
-    emit = Emitter(real_stdout, on_broken=cancel.cancel)
-    current = {"stage": None}
+@dataclass
+class Request:
+    """One run of stages: what the command line (one-shot) or a request line (``--serve``) asks for."""
 
-    def on_signal(signum, frame):  # noqa: ARG001
-        cancel.cancel()
+    job: str
+    stages: str | list[str]  # "a,b" or ["a", "b"]
+    overrides: dict = field(default_factory=dict)  # nested, as job/params.py's parse_overrides gives
+    force: bool = False
+    device: str | None = None
+    plugins: list[str] = field(default_factory=list)
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+
+def request_from_args(args: argparse.Namespace) -> Request:
+    return Request(args.job_dir, args.stages, parse_overrides(args.set), args.force, args.device, list(args.plugin))
+
+
+def run_request(req: Request, emit, cancel: CancelToken, keep_gb: float = DEFAULT_KEEP_GB) -> int:
+    """Run ``req``'s stages, reporting through ``emit`` (an :class:`Emitter` or a :class:`Tagged` one);
+    returns the exit code. Every failure is reported as an ``error`` line, never raised.
+
+    The resident cache's budget for the run is the job's ``models.keep_gb``, else ``keep_gb``; the
+    ``done`` line's ``models`` says what this run loaded, found loaded and released (:func:`models_report`).
+    """
     t0 = time.perf_counter()
+    current = {"stage": None}
+    before = replace(RESIDENT.stats)
     try:
-        args = build_parser().parse_args(argv)
         from .folder import JobDir
         from .runner import apply_overrides, load_plugins, ordered, parse_stage_list, run_stages
 
-        load_plugins(args.plugin)
-        names = ordered(parse_stage_list(args.stages))
-        job = JobDir.open(args.job_dir)
-        apply_overrides(job, parse_overrides(args.set))
-        device = resolve_device(args.device or job.params.get("device"))
-        emit("started", job=os.path.abspath(args.job_dir), stages=names, pid=os.getpid(), device=device)
-        threading.Thread(target=_watch_stdin, args=(cancel, emit, args.cancel_on_eof), daemon=True).start()
+        load_plugins(req.plugins)
+        stages = req.stages if isinstance(req.stages, str) else ",".join(req.stages)
+        names = ordered(parse_stage_list(stages))
+        job = JobDir.open(req.job)
+        apply_overrides(job, req.overrides)
+        device = resolve_device(req.device or job.params.get("device"))
+        budget = ModelCacheParams.of(job.params.get("models")).keep_gb
+        RESIDENT.keep_gb = keep_gb if budget is None else budget
+        emit("started", job=os.path.abspath(req.job), stages=names, pid=os.getpid(), device=device)
 
         def progress(ev: ProgressEvent) -> None:
             current["stage"] = ev.stage
@@ -159,27 +195,23 @@ def main(argv: list[str] | None = None) -> int:
             progress=progress,
             cancel=cancel,
             device=device,
-            force=args.force,
+            force=req.force,
             log=lambda m: emit("log", level="info", message=m),
         )
-        emit("done", stages=result, seconds=round(time.perf_counter() - t0, 3), job=os.path.abspath(args.job_dir))
+        RESIDENT.fit()
+        emit(
+            "done",
+            stages=result,
+            seconds=round(time.perf_counter() - t0, 3),
+            job=os.path.abspath(req.job),
+            models=models_report(before),
+        )
         return EXIT_OK
     except Cancelled:
         emit("cancelled", stage=current["stage"], message="cancelled; the job directory is consistent")
         return EXIT_CANCELLED
     except MeshRefineError as e:
         emit("error", message=e.message, hint=e.hint, kind=type(e).__name__, traceback=traceback.format_exc())
-        return EXIT_ERROR
-    except SystemExit as e:  # argparse: --help is 0, a usage error is an error like any other
-        if e.code in (0, None):
-            return EXIT_OK
-        emit(
-            "error",
-            message="bad worker arguments",
-            hint="see python -m meshrefine_core.worker --help",
-            kind="UsageError",
-            traceback="",
-        )
         return EXIT_ERROR
     except BaseException as e:  # a crash in a stage: report, never hang
         emit(
@@ -190,6 +222,55 @@ def main(argv: list[str] | None = None) -> int:
             traceback=traceback.format_exc(),
         )
         return EXIT_ERROR
+
+
+def models_report(before: CacheStats) -> dict:
+    """The resident cache since ``before``: loads, hits, evictions, what stays (slot → GB) and the budget."""
+    d = RESIDENT.stats.since(before)
+    return dict(
+        loads=d.loads, hits=d.hits, evictions=d.evictions, resident=RESIDENT.resident(), keep_gb=RESIDENT.keep_gb
+    )
+
+
+def usage_error(emit) -> int:
+    emit(
+        "error",
+        message="bad worker arguments",
+        hint="see python -m meshrefine_core.worker --help",
+        kind="UsageError",
+        traceback="",
+    )
+    return EXIT_ERROR
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The one-shot worker (``--serve``: the resident one, job/resident.py)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--serve" in argv:
+        from .resident import main as serve
+
+        return serve(argv)
+    real_stdout = sys.stdout
+    sys.stdout = sys.stderr  # keep stray prints out of the protocol stream
+    cancel = CancelToken()
+    emit = Emitter(real_stdout, on_broken=cancel.cancel)
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        cancel.cancel()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        try:
+            args = build_parser().parse_args(argv)
+            req = request_from_args(args)
+        except SystemExit as e:  # argparse: --help is 0, a usage error is an error like any other
+            return EXIT_OK if e.code in (0, None) else usage_error(emit)
+        except MeshRefineError as e:  # a bad --set
+            emit("error", message=e.message, hint=e.hint, kind=type(e).__name__, traceback=traceback.format_exc())
+            return EXIT_ERROR
+        threading.Thread(target=_watch_stdin, args=(cancel, emit, args.cancel_on_eof), daemon=True).start()
+        return run_request(req, emit, cancel)
     finally:
         sys.stdout = real_stdout
 

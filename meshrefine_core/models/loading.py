@@ -9,11 +9,12 @@ model CPU offload, VAE tiling/slicing) are parameters too, off by default:
 
 :func:`load_pretrained` wraps ``from_pretrained`` so that a checkpoint that does not fit its
 config (a wrong or truncated file), or a pickled ``.bin`` that is not plain tensors, becomes a
-:class:`ModelError` naming the file. :func:`cached` is the process's one cache of loaded models.
+:class:`ModelError` naming the file. :func:`cached` keeps loaded models in the process's resident cache (job/cache.py).
 """
 
 from __future__ import annotations
 
+import gc
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from typing import Any, Callable, TypeVar
 
 import torch
 
+from ..job.cache import RESIDENT
 from ..job.errors import ModelError
 from .registry import weight_file
 
@@ -69,28 +71,50 @@ class LoadOptions:
 
 
 # --------------------------------------------------------------------------- the process cache
-_LOADED: dict[str, tuple[tuple, Any]] = {}
-
-
 def cached(slot: str, key: tuple, build: Callable[[], T]) -> T:
     """What ``build()`` made for ``slot`` (e.g. "single", "multiview", "sam") when it was last
     asked with the same ``key`` (paths, device, dtype, options), else ``build()``'s new result.
 
-    One entry per slot: a new key drops the slot's old models before building, so a resident
-    worker keeps each stage's models loaded between requests but never two versions of them.
+    The process's resident cache (job/cache.py: one entry per slot, a new key drops the slot's old
+    models before building; least recently used models are released beyond ``models.keep_gb``),
+    each entry sized by :func:`model_bytes` and released with :func:`free_device_memory`.
     """
-    held = _LOADED.get(slot)
-    if held is not None and held[0] == key:
-        return held[1]
-    _LOADED.pop(slot, None)
-    obj = build()
-    _LOADED[slot] = (key, obj)
-    return obj
+    return RESIDENT.get(slot, key, build, measure=model_bytes, release=free_device_memory)
 
 
 def clear_cache() -> None:
     """Forget every loaded model (the next request loads from disk again)."""
-    _LOADED.clear()
+    RESIDENT.clear()
+
+
+def model_bytes(obj: Any) -> int:
+    """Bytes of the parameters and buffers of every torch module ``obj`` holds: itself, a diffusers
+    pipeline's components, or the attributes of a wrapper (pipelines/masks.py's segmenter);
+    a tensor shared by two modules counts once."""
+    seen: set[int] = set()
+    total = 0
+    for module in _modules_of(obj):
+        for t in (*module.parameters(), *module.buffers()):
+            if id(t) not in seen:
+                seen.add(id(t))
+                total += t.numel() * t.element_size()
+    return total
+
+
+def _modules_of(obj: Any) -> list[torch.nn.Module]:
+    if isinstance(obj, torch.nn.Module):
+        return [obj]
+    parts = getattr(obj, "components", None)  # a diffusers pipeline
+    if not isinstance(parts, dict):
+        parts = vars(obj) if hasattr(obj, "__dict__") else {}
+    return [m for m in parts.values() if isinstance(m, torch.nn.Module)]
+
+
+def free_device_memory() -> None:
+    """After models are released: collect them now and return CUDA's cached blocks to the driver."""
+    gc.collect()
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
 
 
 def auto_dtype(device: str | torch.device) -> torch.dtype:
