@@ -7,7 +7,7 @@ Subcommands (``meshrefine COMMAND --help`` explains each):
   reconstruct  stage 3 only: refine a job's coarse mesh against its normal images
   texture      texture a job's refined mesh from its six RGB views
   demo         the offline main job: needs no model weights
-  bench        benchmarks: ``bench refine`` and ``bench render``
+  bench        benchmarks: ``bench refine``, ``bench render`` and ``bench generate``
   models       the model registry: list, download, path
   eval         CLIP similarity of a job's result to its prompt, and stage timings
   train        render training data and train the multi-view ControlNet
@@ -284,7 +284,29 @@ def build_parser() -> argparse.ArgumentParser:
     bt = bsub.add_parser("render", parents=[common], help="rasteriser speed")
     bt.add_argument("--faces", type=int, default=20000)
     bt.add_argument("--resolution", type=int, default=256)
+    bt.add_argument("--json", default=None, help="write results as JSON here")
     bt.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_render"))
+    bg = bsub.add_parser(
+        "generate",
+        parents=[common],
+        help="stages 1-2 and SAM with full-size random-weight models: load, step, decode, memory",
+        description="Build full-size random-weight SD 1.5, depth ControlNet, LCM-LoRA, Wonder3D and SAM once "
+        "(into --cache, about 9 GB), then time each stage's cold and warm load, seconds per denoising step, VAE "
+        "decode, the run at the defaults, and peak memory; fast vs standard single view.",
+    )
+    bg.add_argument("--steps", type=int, default=None, help="denoising steps (default: each stage's own)")
+    bg.add_argument("--dtype", default="auto", choices=["auto", "float16", "bfloat16", "float32"])
+    bg.add_argument("--resolution", type=int, default=None, help="single view (default 512 on a GPU, 256 on a CPU)")
+    bg.add_argument("--mv-resolution", type=int, default=None, help="multi-view (default 256 on a GPU, 128 on a CPU)")
+    bg.add_argument(
+        "--stages", default="single,single-fast,multiview,masks", help="comma-separated (default: all four)"
+    )
+    bg.add_argument("--cache", default=None, help="the full-size models folder (default ~/.cache/meshrefine/bench)")
+    bg.add_argument("--json", default=None, help="write results as JSON here")
+    bg.add_argument(
+        "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
+    )
+    bg.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_generate"))
 
     w = sub.add_parser(
         "warmup",

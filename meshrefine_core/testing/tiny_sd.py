@@ -150,7 +150,13 @@ LORA_TARGETS = (
 
 
 def save_tiny_lora(
-    folder: str | Path, sd15_folder: str | Path | None = None, rank: int = 4, seed: int = 4, scale: float = 0.5
+    folder: str | Path,
+    sd15_folder: str | Path | None = None,
+    rank: int = 4,
+    seed: int = 4,
+    scale: float = 0.5,
+    targets: tuple[str, ...] = LORA_TARGETS,
+    dtype: torch.dtype = torch.float32,
 ) -> Path:
     """Write a random LoRA for the tiny SD 1.5 UNet in diffusers' LoRA format (``pytorch_lora_weights.safetensors``
     by ``save_lora_weights``, as the LCM-LoRA's folder holds it); both LoRA matrices are random (``scale``), so
@@ -165,14 +171,15 @@ def save_tiny_lora(
         unet = UNet2DConditionModel.from_pretrained(sd15_folder, subfolder="unet")
     else:
         unet = tiny_sd15_components()["unet"]
-    unet.add_adapter(LoraConfig(r=rank, lora_alpha=rank, target_modules=list(LORA_TARGETS)))
+    unet.add_adapter(LoraConfig(r=rank, lora_alpha=rank, target_modules=list(targets)))
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, p in unet.named_parameters():
             if "lora_" in name:
                 p.copy_(torch.randn(p.shape, generator=gen) * scale)
+    layers = {k: v.to(dtype) for k, v in get_peft_model_state_dict(unet).items()}
     StableDiffusionPipeline.save_lora_weights(
-        folder, unet_lora_layers=get_peft_model_state_dict(unet), weight_name=LORA_WEIGHTS, safe_serialization=True
+        folder, unet_lora_layers=layers, weight_name=LORA_WEIGHTS, safe_serialization=True
     )
     return Path(folder)
 

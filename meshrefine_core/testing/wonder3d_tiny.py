@@ -180,14 +180,29 @@ def _save_half_bin(model: torch.nn.Module, path: Path, dtype: torch.dtype) -> No
     torch.save({k: v.detach().to(dtype).contiguous() for k, v in model.state_dict().items()}, path)
 
 
+def _save_half_safetensors(model: torch.nn.Module, path: Path, dtype: torch.dtype) -> None:
+    """The state dict in ``dtype`` as safetensors (the name diffusers and transformers look for)."""
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().to(dtype).contiguous() for k, v in model.state_dict().items()}, str(path))
+
+
 def save_hub_layout(
-    folder: str | Path, layout: str | Path, unet, vae, image_encoder, dtype: torch.dtype = torch.float16
+    folder: str | Path,
+    layout: str | Path,
+    unet,
+    vae,
+    image_encoder,
+    dtype: torch.dtype = torch.float16,
+    safetensors: bool = False,
 ) -> Path:
     """Save the models into ``folder`` as the hub repo lays them out; returns ``folder``.
 
     ``layout``: a folder holding the hub repo's :data:`HUB_LAYOUT_FILES` (tests/data/wonder3d_hub_layout),
-    copied verbatim. Weights are ``dtype`` pickled ``.bin`` files; the UNet config gets
-    :data:`HUB_LEGACY_UNET_KEYS`, the CLIP config the stored dtype.
+    copied verbatim. Weights are ``dtype`` pickled ``.bin`` files (``safetensors``: safetensors files of
+    the same names' stems instead); the UNet config gets :data:`HUB_LEGACY_UNET_KEYS`, the CLIP config the
+    stored dtype.
     """
     folder, layout = Path(folder), Path(layout)
     for rel in HUB_LAYOUT_FILES:
@@ -196,16 +211,17 @@ def save_hub_layout(
     unet.save_config(folder / "unet")
     cfg_file = folder / "unet" / "config.json"
     cfg_file.write_text(json.dumps({**json.loads(cfg_file.read_text()), **HUB_LEGACY_UNET_KEYS}, indent=2))
-    _save_half_bin(unet, folder / "unet" / "diffusion_pytorch_model.bin", dtype)
+    save, ext = (_save_half_safetensors, "safetensors") if safetensors else (_save_half_bin, "bin")
+    save(unet, folder / "unet" / f"diffusion_pytorch_model.{ext}", dtype)
     vae.save_config(folder / "vae")
-    _save_half_bin(vae, folder / "vae" / "diffusion_pytorch_model.bin", dtype)
+    save(vae, folder / "vae" / f"diffusion_pytorch_model.{ext}", dtype)
     image_encoder.config.save_pretrained(folder / "image_encoder")
     cfg_file = folder / "image_encoder" / "config.json"
     cfg = json.loads(cfg_file.read_text())
     cfg.pop("dtype", None)
     cfg["torch_dtype"] = str(dtype).replace("torch.", "")  # the key transformers 4 wrote
     cfg_file.write_text(json.dumps(cfg, indent=2))
-    _save_half_bin(image_encoder, folder / "image_encoder" / "pytorch_model.bin", dtype)
+    save(image_encoder, folder / "image_encoder" / ("model.safetensors" if safetensors else "pytorch_model.bin"), dtype)
     return folder
 
 

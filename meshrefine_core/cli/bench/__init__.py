@@ -51,5 +51,35 @@ def cli_bench_render(args: argparse.Namespace) -> int:
     from ...job.device import resolve_device
     from .render import bench_render
 
-    bench_render(faces=args.faces, resolution=args.resolution, device=resolve_device(args.device))
+    res = bench_render(faces=args.faces, resolution=args.resolution, device=resolve_device(args.device))
+    if args.json:
+        import json
+        from pathlib import Path
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
     return 0
+
+
+def cli_bench_generate(args: argparse.Namespace) -> int:
+    from ...job.device import resolve_device
+    from ...job.errors import EXIT_OK, InputError
+    from .generate import BenchSettings, bench_generate
+
+    stages = tuple(x.strip() for x in args.stages.split(",") if x.strip())
+    s = BenchSettings(
+        device=resolve_device(args.device),
+        dtype=args.dtype,
+        steps=args.steps,
+        resolution=args.resolution,
+        mv_resolution=args.mv_resolution,
+        stages=stages,
+        cache=args.cache,
+        tiny=args.tiny,
+    )
+    try:
+        s.validate()
+    except ValueError as e:
+        raise InputError(str(e), "see `meshrefine bench generate --help`") from e
+    bench_generate(s, json_path=args.json)
+    return EXIT_OK
