@@ -17,7 +17,7 @@ def _modules():
 def _on_load_pre(*_args):
     from . import session
 
-    session.shutdown()
+    session.shutdown(keep_resident=True)  # the loaded models do not depend on the file
 
 
 def register() -> None:

@@ -28,6 +28,9 @@ DEFAULTS = dict(
     max_faces=DEFAULT_MAX_FACES,
     worker_plugins="",
     cancel_grace=5.0,
+    worker_mode="RESIDENT",
+    keep_gb=8.0,
+    idle_minutes=10.0,
 )
 
 #: What "Check setup" and "Install" found, shown in the preferences (runtime only).
@@ -120,6 +123,29 @@ class MeshRefinePreferences(bpy.types.AddonPreferences):
         description="Seconds to wait after Cancel before the worker is terminated",
     )
 
+    worker_mode: EnumProperty(
+        name="Worker",
+        default=DEFAULTS["worker_mode"],
+        items=[
+            ("RESIDENT", "Keep models loaded", "One worker process for every run: later runs start without reloading"),
+            ("ONE_SHOT", "New process per run", "Start the worker for each run and end it after (frees all memory)"),
+        ],
+    )
+    keep_gb: FloatProperty(
+        name="Keep models (GB)",
+        default=DEFAULTS["keep_gb"],
+        min=0.0,
+        max=1024.0,
+        description="Memory the resident worker may keep for loaded models; beyond it the least recently used go",
+    )
+    idle_minutes: FloatProperty(
+        name="Unload after (min)",
+        default=DEFAULTS["idle_minutes"],
+        min=0.0,
+        max=1440.0,
+        description="Idle minutes after which the resident worker releases its models (it exits after 3x as long; 0 = never)",
+    )
+
     def draw(self, context):
         layout = self.layout
         col = layout.column()
@@ -148,6 +174,11 @@ class MeshRefinePreferences(bpy.types.AddonPreferences):
         col.prop(self, "render_engine")
         col.prop(self, "max_faces")
         col.prop(self, "cancel_grace")
+        col.prop(self, "worker_mode")
+        if self.worker_mode == "RESIDENT":
+            row = col.row(align=True)
+            row.prop(self, "keep_gb")
+            row.prop(self, "idle_minutes")
         col.prop(self, "worker_plugins")
         col.operator("meshrefine.check_setup", icon="CHECKMARK")
         for ok, text in SETUP_REPORT:
@@ -198,6 +229,10 @@ def worker_config(prefs, device: str | None = None) -> WorkerConfig:
         env=env,
         plugins=[p.strip() for p in prefs.worker_plugins.split(",") if p.strip()],
         cancel_grace_s=float(prefs.cancel_grace),
+        resident=prefs.worker_mode == "RESIDENT",
+        keep_gb=float(prefs.keep_gb),
+        idle_unload_s=60.0 * float(prefs.idle_minutes),
+        idle_exit_s=3 * 60.0 * float(prefs.idle_minutes),
     )
 
 

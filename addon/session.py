@@ -21,7 +21,7 @@ from . import job as jobmod
 from ._core import InputError, MeshRefineError, folder
 from ._core import runner as core_stages
 from .prefs import get_prefs, worker_config
-from .worker_client import WorkerProcess
+from .worker_client import ResidentWorker, WorkerProcess
 
 #: Panel buttons → worker stages (the ``render`` stage is done by Blender beforehand when needed);
 #: "ALL" is the core's pipeline order (job/runner.py: PIPELINE_ORDER) less render and texture.
@@ -37,6 +37,8 @@ NEEDS_RENDER = {"single", "multiview", "masks"}
 
 #: The running (or last) session; there is at most one job at a time.
 ACTIVE: "Session | None" = None
+#: The resident worker every run reuses (preference "Worker": keep models loaded); started on the first run.
+RESIDENT: "ResidentWorker | None" = None
 
 
 @dataclass
@@ -201,7 +203,7 @@ class Session:
     def __init__(self, spec: JobSpec, cfg):
         self.spec = spec
         self.cfg = cfg
-        self.worker = WorkerProcess(cfg, spec.job_root, spec.stages, force=spec.force)
+        self.worker = open_worker(cfg, spec)
         self.running = False
         self.status = ""  # done | error | cancelled
         self.preview_name = f"{spec.base_name}_refining"
@@ -209,6 +211,7 @@ class Session:
         self.previous_result = ""  # the panel's result before this job (Texture prefers it)
         self.log: list[str] = []
         self.stage_results: dict[str, str] = {}
+        self.models: dict = {}  # the done line's report of the worker's model cache (job/worker.py)
         self.started_at = 0.0
 
     def start(self) -> None:
@@ -288,6 +291,7 @@ class Session:
                 del self.log[:-50]
             elif kind == "done":
                 self.stage_results = dict(m.get("stages") or {})
+                self.models = dict(m.get("models") or {})  # loads / hits / evictions / resident
         if preview_mesh and os.path.isfile(preview_mesh):
             results.update_preview_object(self.preview_name, self.spec.collection, preview_mesh, self.spec.norm)
 
@@ -383,10 +387,30 @@ def cancel_active() -> bool:
     return False
 
 
-def shutdown() -> None:
-    """Unregister / file load: stop a running worker so it does not outlive its session."""
+def open_worker(cfg, spec: JobSpec):
+    """The run's worker: a request on the resident worker (started, or restarted with a new
+    configuration, as needed), or with the one-shot preference a process of its own."""
+    global RESIDENT
+    if not cfg.resident:
+        return WorkerProcess(cfg, spec.job_root, spec.stages, force=spec.force)
+    if RESIDENT is not None and RESIDENT.cfg != cfg:  # preferences changed: a worker started with the new ones
+        RESIDENT.stop()
+        RESIDENT = None
+    if RESIDENT is None:
+        RESIDENT = ResidentWorker(cfg)
+    return RESIDENT.request(spec.job_root, spec.stages, force=spec.force)
+
+
+def shutdown(keep_resident: bool = False) -> None:
+    """Unregister / file load: stop a running worker so it does not outlive its session; on
+    unregister (``keep_resident`` False) stop the resident worker too (quitting Blender closes its
+    stdin, which stops it as well)."""
+    global RESIDENT
     if ACTIVE is not None and ACTIVE.running:
         ACTIVE.worker.cancel()
         if ACTIVE.worker.wait(timeout=2.0) is None:
             ACTIVE.worker.kill()
         ACTIVE.running = False
+    if not keep_resident and RESIDENT is not None:
+        RESIDENT.stop()
+        RESIDENT = None

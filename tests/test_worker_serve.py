@@ -199,3 +199,57 @@ def test_idle_timeout_releases_models_then_exits(tiny, tmp_path):
     assert s.until(lambda m: m["type"] == "exit", timeout=30)["reason"] == "idle"
     assert 3 <= time.monotonic() - t0 < 30
     assert s.proc.wait(timeout=30) == 0
+
+
+# --------------------------------------------------------------------------- the add-on's client (no bpy)
+def _drain(run, timeout=120.0) -> list[dict]:
+    msgs, t0 = [], time.monotonic()
+    while not run.finished():
+        msgs += run.messages()
+        assert time.monotonic() - t0 < timeout, "the request did not finish"
+        time.sleep(0.02)
+    return msgs + run.messages()
+
+
+def test_client_reuses_the_process_and_restarts_it_after_a_crash(tmp_path, monkeypatch):
+    import os
+    import signal
+    import sys
+    from pathlib import Path
+
+    from addon.worker_client import ResidentWorker, WorkerConfig
+
+    tests = Path(__file__).resolve().parent
+    monkeypatch.setenv("PYTHONPATH", str(tests))
+    cfg = WorkerConfig(python=sys.executable, core_parent=str(tests.parent), plugins=["stage_plugins"], device="cpu")
+    job = toy_job(tmp_path / "job")
+    server = ResidentWorker(cfg)
+    try:
+        first = server.request(job.root, ["toy_a"])
+        first.start()
+        _drain(first)
+        second = server.request(job.root, ["toy_a", "toy_b"], force=True)
+        second.start()
+        msgs = _drain(second)
+        assert first.outcome() == second.outcome() == ("done", "", "")
+        assert first.pid == second.pid and server.starts == 1
+        assert [m["type"] for m in msgs][0] == "started" and msgs[-1]["stages"] == {"toy_a": "ran", "toy_b": "ran"}
+
+        doomed = server.request(job.root, ["sleepy"])
+        doomed.start()
+        while not any(m["type"] == "progress" for m in doomed.messages()):
+            time.sleep(0.02)
+        os.kill(doomed.pid, signal.SIGKILL)  # a segfault or an out-of-memory kill
+        _drain(doomed, timeout=30)
+        status, message, hint = doomed.outcome()
+        assert status == "error" and "stopped unexpectedly" in message and "SIGKILL" in message
+        assert str(job.root / "worker.log") in hint
+
+        after = server.request(job.root, ["toy_a"], force=True)
+        after.start()
+        _drain(after)
+        assert after.outcome()[0] == "done" and after.pid != first.pid and server.starts == 2
+        assert "request" in (job.root / "worker.log").read_text()
+    finally:
+        server.stop()
+    assert not server.alive()
