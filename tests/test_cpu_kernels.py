@@ -176,6 +176,41 @@ def test_stage3_loss_matches_the_torch_path_and_finite_differences(monkeypatch):
             assert torch.autograd.gradcheck(lambda x: L1Sums.apply(x, target[:2, 2:11, 3:14], True), (small,))
 
 
+def test_weighted_stage3_loss_is_the_loss_of_the_weighted_images(monkeypatch):
+    """The robust weights folded into the kernel (``pixel_weights``) give what multiplying both images
+    by them gives, on both backends, and their gradient against finite differences."""
+    from meshrefine_core.refine.losses import L1Sums, refine_losses
+
+    gen = torch.Generator().manual_seed(1)
+    pred = torch.zeros(3, 30, 26, 4, dtype=torch.float64)
+    pred[:, 3:-3, 3:-3] = torch.randn(3, 24, 20, 4, generator=gen, dtype=torch.float64)
+    target = torch.zeros(3, 30, 26, 4, dtype=torch.float64)
+    target[:, 5:25, 4:22] = torch.randn(3, 20, 18, 4, generator=gen, dtype=torch.float64)
+    w = torch.rand(3, 30, 26, generator=gen, dtype=torch.float64)
+    w[w < 0.3] = 0.0  # distrusted pixels
+    vw = torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64)
+
+    def run(fold: bool):
+        p = pred.clone().requires_grad_(True)
+        wt = target * w[..., None]
+        if fold:
+            total, _ = refine_losses(p, wt, vw, 1.0, 0.7, 2.0, box=(2, 28, 2, 24), pixel_weights=w)
+        else:
+            total, _ = refine_losses(p * w[..., None], wt, vw, 1.0, 0.7, 2.0, box=(2, 28, 2, 24))
+        total.backward()
+        return float(total.detach()), p.grad
+
+    for compiled in (True, False):
+        with monkeypatch.context() as mp:
+            if not compiled:
+                mp.setenv("MESHREFINE_KERNELS", "torch")
+            (ta, ga), (tb, gb) = run(True), run(False)
+            assert ta == pytest.approx(tb, rel=1e-12) and torch.allclose(ga, gb, atol=1e-12)
+            assert float(ga[w == 0].abs().max()) == 0.0  # a weight of 0 passes no gradient
+            small, ws = pred[:2, 2:11, 3:14].clone().requires_grad_(True), w[:2, 2:11, 3:14]
+            assert torch.autograd.gradcheck(lambda x: L1Sums.apply(x, target[:2, 2:11, 3:14], True, ws), (small,))
+
+
 @pytest.mark.parametrize("kind", ["bumpy", "two", "open"])
 def test_remesh_edge_topology_matches_the_torch_path(kind, monkeypatch):
     from meshrefine_core.mesh.topology import build_topology

@@ -14,12 +14,19 @@ from ..mesh.backend import as_numpy, njit, numba, prange
 if numba is not None:
 
     @njit(cache=True, nogil=True)
-    def _diff_cf(pred, target, b, d):  # pragma: no cover - compiled
-        """d (4, H, W) = pred[b] − target[b], channel-first (the stencils below run along rows)."""
+    def _diff_cf(pred, target, weight, b, d):  # pragma: no cover - compiled
+        """d (4, H, W) = w·pred[b] − target[b], channel-first (the stencils below run along rows);
+        w = weight[b] per pixel, or 1 when ``weight`` is empty."""
+        weighted = weight.shape[0] > 0
         for i in range(pred.shape[1]):
             for j in range(pred.shape[2]):
-                for c in range(4):
-                    d[c, i, j] = pred[b, i, j, c] - target[b, i, j, c]
+                if weighted:
+                    wij = weight[b, i, j]
+                    for c in range(4):
+                        d[c, i, j] = wij * pred[b, i, j, c] - target[b, i, j, c]
+                else:
+                    for c in range(4):
+                        d[c, i, j] = pred[b, i, j, c] - target[b, i, j, c]
 
     @njit(inline="always")
     def _sobel_at(up, mid, dn, j):  # pragma: no cover - compiled
@@ -29,11 +36,11 @@ if numba is not None:
         return gx, gy
 
     @njit(cache=True, parallel=True, nogil=True, fastmath=True)
-    def _l1_sums_kernel(pred, target, sums, diff):  # pragma: no cover - compiled
+    def _l1_sums_kernel(pred, target, weight, sums, diff):  # pragma: no cover - compiled
         nb, h, w = pred.shape[0], pred.shape[1], pred.shape[2]
         for b in prange(nb):
             d = diff[b]
-            _diff_cf(pred, target, b, d)
+            _diff_cf(pred, target, weight, b, d)
             sn = ss = sg = 0.0
             for c in range(4):
                 for i in range(h):
@@ -55,7 +62,7 @@ if numba is not None:
             sums[b, 0], sums[b, 1], sums[b, 2] = sn, ss, sg
 
     @njit(cache=True, parallel=True, nogil=True, fastmath=True)
-    def _l1_sums_bwd_kernel(diff, g, out, grad):  # pragma: no cover - compiled
+    def _l1_sums_bwd_kernel(diff, g, weight, out, grad):  # pragma: no cover - compiled
         nb, h, w = diff.shape[0], diff.shape[2], diff.shape[3]
         for b in prange(nb):
             d = diff[b]
@@ -93,28 +100,45 @@ if numba is not None:
                             + 2.0 * (yu[j + 1] - yd[j + 1])
                             + (yu[j] - yd[j])
                         )
-        for b in prange(nb):  # channel-last, as the image it is the gradient of
+        weighted = weight.shape[0] > 0
+        for b in prange(nb):  # channel-last, as the image it is the gradient of; times w (d = w·pred − t)
             for i in range(h):
                 for j in range(w):
-                    for c in range(4):
-                        grad[b, i, j, c] = out[b, c, i, j]
+                    if weighted:
+                        wij = weight[b, i, j]
+                        for c in range(4):
+                            grad[b, i, j, c] = wij * out[b, c, i, j]
+                    else:
+                        for c in range(4):
+                            grad[b, i, j, c] = out[b, c, i, j]
 
 
-def l1_sums_forward(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, 3) per view: sum |pred − target| over the normal channels, over the mask channel, and
+def _weight_array(weight: torch.Tensor | None, like: np.ndarray) -> np.ndarray:
+    """``weight`` (B, H, W) as the kernels take it: contiguous, ``like``'s dtype; empty for none."""
+    if weight is None:
+        return np.empty((0, 1, 1), like.dtype)
+    return np.ascontiguousarray(weight.detach().numpy(), like.dtype)
+
+
+def l1_sums_forward(
+    pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3) per view: sum |w·pred − target| over the normal channels, over the mask channel, and
     sum |Sobel_x| + |Sobel_y| (unnormalised) of the normal channels' difference (interior pixels);
-    and that difference (B, 4, H, W), channel-first, for :func:`l1_sums_backward`."""
+    and that difference (B, 4, H, W), channel-first, for :func:`l1_sums_backward`. ``weight``
+    (B, H, W) multiplies ``pred`` per pixel (a weighted L1 when ``target`` is weighted the same);
+    None: 1."""
     p = as_numpy(pred)
     sums = np.zeros((pred.shape[0], 3), np.float64)
     diff = np.empty((p.shape[0], 4, p.shape[1], p.shape[2]), p.dtype)
-    _l1_sums_kernel(p, target.detach().numpy(), sums, diff)
+    _l1_sums_kernel(p, target.detach().numpy(), _weight_array(weight, p), sums, diff)
     return torch.from_numpy(sums).to(pred.dtype), torch.from_numpy(diff)
 
 
-def l1_sums_backward(diff: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """Gradient (B, H, W, 4) of pred from that of the (B, 3) sums."""
+def l1_sums_backward(diff: torch.Tensor, g: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Gradient (B, H, W, 4) of pred from that of the (B, 3) sums (``weight`` as the forward's)."""
     out = np.zeros(tuple(diff.shape), diff.numpy().dtype)
     b, _, h, w = diff.shape
     grad = np.empty((b, h, w, 4), out.dtype)
-    _l1_sums_bwd_kernel(diff.numpy(), as_numpy(g.to(torch.float64)), out, grad)
+    _l1_sums_bwd_kernel(diff.numpy(), as_numpy(g.to(torch.float64)), _weight_array(weight, out), out, grad)
     return torch.from_numpy(grad)

@@ -74,8 +74,13 @@ def refine_losses(
     w_sil: float = 1.0,
     box: tuple[int, int, int, int] | None = None,
     full_size: tuple[int, int] | None = None,
+    pixel_weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``pred``/``target`` (B, H, W, 4) [normal·mask, mask]; ``view_weights`` (B,). Returns (total, terms).
+
+    ``pixel_weights`` (B, H, W), constants: ``pred`` is compared as w·pred, so with a ``target``
+    already multiplied by the same w the terms are a weighted L1 (w·|p − t| = |w·p − w·t|; the
+    robust weights, refine/robust.py); folded into the compiled kernel (no extra pass per step).
 
     Terms are means over the whole image, computed inside ``box`` (r0, r1, c0, c1) only, which
     must hold every pixel where either image is nonzero with a 2-pixel margin (outside it both
@@ -91,7 +96,11 @@ def refine_losses(
         box = union_box(foreground_box(pred[..., 3]), foreground_box(target.abs().sum(-1)))
     whole = tuple(box) == (0, pred.shape[1], 0, pred.shape[2])
     rs, cs = slice(box[0], box[1]), slice(box[2], box[3])
-    sums = L1Sums.apply(pred if whole else pred[:, rs, cs], target if whole else target[:, rs, cs], bool(w_grad))
+    if pixel_weights is not None and not whole:
+        pixel_weights = pixel_weights[:, rs, cs]
+    sums = L1Sums.apply(
+        pred if whole else pred[:, rs, cs], target if whole else target[:, rs, cs], bool(w_grad), pixel_weights
+    )
     l_n = (sums[:, 0] * vw).sum() / (3 * h * w)
     l_s = (sums[:, 1] * vw).sum() / (h * w)
     terms = {"normal": l_n, "sil": l_s}
@@ -103,8 +112,12 @@ def refine_losses(
     return total, terms
 
 
-def _l1_sums_torch(pred: torch.Tensor, target: torch.Tensor, with_sobel: bool) -> torch.Tensor:
+def _l1_sums_torch(
+    pred: torch.Tensor, target: torch.Tensor, with_sobel: bool, weight: torch.Tensor | None = None
+) -> torch.Tensor:
     """The torch formula of :class:`L1Sums`."""
+    if weight is not None:
+        pred = pred * weight[..., None]
     d = (pred - target).permute(0, 3, 1, 2)  # (B, 4, h', w'): slices stay contiguous
     dn = d[:, :3].contiguous()
     s_n = dn.abs().sum(dim=(1, 2, 3))
@@ -119,15 +132,17 @@ def _l1_sums_torch(pred: torch.Tensor, target: torch.Tensor, with_sobel: bool) -
 
 class L1Sums(torch.autograd.Function):
     """Per-view sums (B, 3) of |Δn|, |Δmask| and |Sobel_x Δn| + |Sobel_y Δn| (unnormalised, interior
-    pixels; 0 unless ``with_sobel``) for ``pred`` vs ``target`` (B, H, W, 4). Compiled on CPU (one
-    pass, forward and backward; the Sobel sums always), else the torch formula."""
+    pixels; 0 unless ``with_sobel``) for w·``pred`` vs ``target`` (B, H, W, 4), w the optional
+    (B, H, W) ``weight`` (a constant: no gradient flows to it). Compiled on CPU (one pass, forward
+    and backward; the Sobel sums always), else the torch formula."""
 
     @staticmethod
-    def forward(ctx, pred, target, with_sobel):
+    def forward(ctx, pred, target, with_sobel, weight=None):
         ctx.compiled = use_compiled(pred)
         if not ctx.compiled:
-            return graph_forward(ctx, _l1_sums_torch, pred, target, with_sobel)
-        sums, diff = kernels.l1_sums_forward(pred, target)
+            return graph_forward(ctx, _l1_sums_torch, pred, target, with_sobel, weight)
+        sums, diff = kernels.l1_sums_forward(pred, target, weight)
+        ctx.weight = weight
         ctx.save_for_backward(diff)
         return sums
 
@@ -136,4 +151,4 @@ class L1Sums(torch.autograd.Function):
         if not ctx.compiled:
             return graph_backward(ctx, g)
         (diff,) = ctx.saved_tensors
-        return kernels.l1_sums_backward(diff, g), None, None
+        return kernels.l1_sums_backward(diff, g, ctx.weight), None, None, None

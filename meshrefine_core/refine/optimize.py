@@ -229,11 +229,13 @@ def refine_mesh(
         )
         r0, r1, c0, c1 = renderer.last_box  # the window rendered: it holds the mesh and the targets' foreground
         tgt_v = tgt_v[:, r0:r1, c0:c1]
-        if weights is not None:  # a weighted L1: w·|p − t| = |w·p − w·t|
-            w_pix = weighted[res][0] if views is None else weighted[res][0].index_select(0, views)
-            pred = pred * w_pix[:, r0:r1, c0:c1, None]
+        w_pix = None  # a weighted L1, w·|p − t| = |w·p − w·t|: the loss's kernel multiplies pred by w
+        if weights is not None:
+            w_pix = (weighted[res][0] if views is None else weighted[res][0].index_select(0, views))[:, r0:r1, c0:c1]
         if p.warp_blur_px > 0 and res == full_res:
             sigma = p.warp_blur_px * res / REFERENCE_RESOLUTION
+            if w_pix is not None:  # weigh before the blur
+                pred, w_pix = pred * w_pix[..., None], None
             pred, tgt_v = blur(pred, sigma), blur(tgt_v, sigma)
         total, parts = refine_losses(
             pred,
@@ -244,6 +246,7 @@ def refine_mesh(
             p.w_sil,
             box=(0, r1 - r0, 0, c1 - c0),
             full_size=(res, res),
+            pixel_weights=w_pix,
         )
         (total * p.loss_scale).backward()
         if opt.vertices.grad is not None:  # one bad pixel must not poison the optimizer state
