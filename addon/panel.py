@@ -135,13 +135,9 @@ class VIEW3D_PT_meshrefine_images(_Base, bpy.types.Panel):
         if img is None:
             layout.label(text="Not made yet: run its stage", icon="INFO")
             return
+        if s.preview == "consistency":  # the masks stage's cross-view check
+            layout.label(text="Red: no other view explains it; blue: missing")
         _image(layout, img)
-        check = bpy.data.images.get(image_name(st.base_name, "consistency")) if s.preview == "masks" else None
-        if (
-            check is not None
-        ):  # beside the masks: red = no other view explains it, blue = missing, red frame = distrusted
-            layout.label(text="Consistency: red extra, blue missing")
-            _image(layout, check)
 
 
 def _image(layout, img) -> None:

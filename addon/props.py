@@ -17,6 +17,12 @@ PREVIEW_ITEMS = [
     ("normals", "Normals", "Stage 2: the six generated normal views"),
     ("rgb", "Colour", "Stage 2: the six generated colour views"),
     ("masks", "Masks", "Stage 2: the six foreground masks"),
+    (
+        "consistency",
+        "Checks",
+        "The masks' cross-view check: grey mask, red where no other view explains it, blue where it misses "
+        "what the other views and the coarse mesh show, a red frame on a distrusted view",
+    ),
     ("coarse", "Coarse", "The six normal renders of the coarse mesh"),
 ]
 

@@ -223,8 +223,10 @@ def test_addon_names_the_distrusted_views(tmp_path):
     (tmp_path / "bad" / "job.json").write_text("{not json")
     got = run_blender(
         f"""
-        from addon import results
+        from addon import props, results
         emit({{
+            "show": [item[0] for item in props.PREVIEW_ITEMS],
+            "images": sorted(results.IMAGE_FILES),
             "job": results.distrusted_views({str(job.root)!r}),
             "bad": results.distrusted_views({str(tmp_path / "bad")!r}),
             "none": results.distrusted_views({str(tmp_path / "nowhere")!r}),
@@ -236,5 +238,6 @@ def test_addon_names_the_distrusted_views(tmp_path):
     )
     assert got["job"] == ["front", "right"] and got["bad"] == [] and got["none"] == []
     assert got["kinds"] == ["masks", "consistency"]
+    assert sorted(got["show"]) == got["images"]  # every image sheet has its Show item, the checks too
     assert got["files"] == [f"multiview/consistency_{i:02d}.png" for i in range(6)]
     assert all(job.path(f).exists() for f in got["files"])
