@@ -84,8 +84,8 @@ def bench_robust(
     rows = [r for r in rows if not r.get("error")]
     todo = [
         (str(p), t, int(s), v, int(iters), dict(extra or {}))
+        for s in seeds  # seed by seed: an interrupted grid has every mesh and target of its first seeds
         for p in paths
-        for s in seeds
         for t in targets
         for v in variants
         if (p.stem, t, int(s), v, int(iters)) not in done
