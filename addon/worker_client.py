@@ -337,6 +337,7 @@ class ResidentWorker:
         self.command = build_serve_command(cfg)
         self.proc: subprocess.Popen | None = None
         self.starts = 0  # processes started (1 while the first one lives)
+        self.exiting = False  # its `exit` line came (it ends by itself: idle, a signal)
         self._lock = threading.Lock()
         self._requests: dict[str, ResidentRequest] = {}
         self._current: ResidentRequest | None = None  # the newest request (stderr goes to its log)
@@ -359,6 +360,8 @@ class ResidentWorker:
     # -- used by ResidentRequest --------------------------------------------------------
     def _submit(self, req: "ResidentRequest") -> None:
         """Send ``req`` (starting the process first if none is alive); raises OSError if it cannot start."""
+        if self.exiting and self.alive():  # it said goodbye (idle exit): let it go, start a new one
+            self.stop()
         if not self.alive():
             self._start()
         with self._lock:
@@ -390,6 +393,7 @@ class ResidentWorker:
             **kw,
         )
         self.starts += 1
+        self.exiting = False
         proc = self.proc
         self._readers = [
             threading.Thread(target=self._read_stdout, args=(proc,), daemon=True),
@@ -421,6 +425,8 @@ class ResidentWorker:
                         raise ValueError
                 except ValueError:
                     msg = {"type": "log", "level": "stdout", "message": text}
+                if msg["type"] == "exit":
+                    self.exiting = True
                 with self._lock:
                     req = self._requests.get(str(msg.get("id"))) if msg.get("id") is not None else None
                     if req is None and msg["type"] == "log" and self._current is not None:

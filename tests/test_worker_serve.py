@@ -253,3 +253,32 @@ def test_client_reuses_the_process_and_restarts_it_after_a_crash(tmp_path, monke
     finally:
         server.stop()
     assert not server.alive()
+
+
+def test_client_starts_a_new_worker_after_the_idle_exit(tmp_path, monkeypatch):
+    import sys
+    from pathlib import Path
+
+    from addon.worker_client import ResidentWorker, WorkerConfig
+
+    tests = Path(__file__).resolve().parent
+    monkeypatch.setenv("PYTHONPATH", str(tests))
+    cfg = WorkerConfig(python=sys.executable, core_parent=str(tests.parent), plugins=["stage_plugins"], device="cpu")
+    cfg.idle_exit_s = 1.0
+    job = toy_job(tmp_path / "job")
+    server = ResidentWorker(cfg)
+    try:
+        first = server.request(job.root, ["toy_a"])
+        first.start()
+        _drain(first)
+        t0 = time.monotonic()
+        while server.alive():
+            assert time.monotonic() - t0 < 30, "no idle exit"
+            time.sleep(0.05)
+        assert server.exiting and server.proc.returncode == 0
+        second = server.request(job.root, ["toy_a"], force=True)
+        second.start()
+        _drain(second)
+        assert second.outcome()[0] == "done" and server.starts == 2
+    finally:
+        server.stop()
