@@ -17,6 +17,7 @@ lowest NC difference to it, the largest flipped share and self-intersections, th
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -95,7 +96,9 @@ def bench_robust(
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the worker processes inherit one thread each
     try:
-        with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        # spawned, not forked: each worker imports numba and torch afresh with one thread (a fork
+        # inherits the parent's thread pools and numba refuses a different thread count)
+        with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(run_cell, *cell) for cell in todo]
             for n, fut in enumerate(as_completed(futures), 1):
                 row = fut.result()
