@@ -69,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_params(params)  # before anything is written: a typo never reaches job.json
     device = resolve_device(args.device)
     job, report = prepare_job(
-        args.job, args.mesh, params, start_azimuth_deg=args.start_azimuth, decimate_to=args.decimate
+        args.job, args.mesh, params, start_azimuth_deg=args.start_azimuth, decimate_to=args.decimate, region=args.region
     )
     for line in report.lines():
         _say(f"input: {line}")
@@ -174,6 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="first decimate a coarse mesh of more than N faces to about N (meshes over the face limit are refused)",
     )
+    r.add_argument(
+        "--region",
+        default=None,
+        metavar="FILE",
+        help="refine only a region: per-vertex weights in [0, 1] of the coarse mesh (.npy, or a PLY with a "
+        "'region' vertex property; a PLY mesh's own 'region' property is used without this)",
+    )
     r.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE", help="set a parameter (JSON value)")
     r.set_defaults(func=cmd_run)
 
@@ -257,6 +264,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(comma-separated, applied in that order; docs/refine.md); the bare flag is rotate,noise",
     )
     br.add_argument("--perturb-seed", type=int, default=0, metavar="N", help="seed of the perturbations (default 0)")
+    br.add_argument(
+        "--region",
+        default=None,
+        metavar="box:X0,Y0,Z0,X1,Y1,Z1",
+        help="also refine only the coarse vertices in this box (normalised frame) and compare it with the "
+        "whole-mesh run inside the box (the row's 'region')",
+    )
     br.add_argument(
         "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field (repeatable)"
     )

@@ -130,7 +130,9 @@ for _s in [
         inputs=[*_views("rgb", "multiview"), *_views("mask", "render")],
         outputs=_views("mask", "multiview"),
         depends=["multiview", "render"],
-        optional_inputs=["cameras.json"],  # the cross-view consistency record needs the rig (skipped without)
+        # the cross-view consistency record needs the rig (skipped without); with a region
+        # (region.npy) the stage composites stage 3's targets from the coarse mesh's renders
+        optional_inputs=["cameras.json", "region.npy", "coarse.ply", *_views("normal", "render")],
         param_keys=["models"],
         version="2",  # 2: that record (refine/robust.py)
         params="meshrefine_core.stages.masks:MaskParams",
@@ -142,6 +144,8 @@ for _s in [
         inputs=["coarse.ply", "cameras.json", *_views("normal", "multiview"), *_views("mask", "multiview")],
         outputs=["refine/refined.ply"],
         depends=["masks", "multiview"],
+        # with a region: the weights and the masks stage's composited targets (refine/region.py)
+        optional_inputs=["region.npy", *_views("target_normal", "multiview"), *_views("target_mask", "multiview")],
         param_keys=["seed"],
         version="2",  # 2: robust weights (consistency, silhouette band, normal alignment) on by default
         params="meshrefine_core.stages.refine:RefineStageParams",

@@ -36,23 +36,30 @@ _TYPES = {
 }
 
 
-def encode_ply(vertices: np.ndarray, faces: np.ndarray) -> bytes:
-    """(V, 3) vertices and (F, 3) triangles → binary little-endian PLY bytes (double coordinates).
+def encode_ply(vertices: np.ndarray, faces: np.ndarray, scalars: dict[str, np.ndarray] | None = None) -> bytes:
+    """(V, 3) vertices and (F, 3) triangles → binary little-endian PLY bytes (double coordinates);
+    ``scalars`` adds float vertex properties (name → (V,), e.g. ``region``).
 
-    The header is the one the add-on has always written: the same mesh gives the same bytes, so the
-    stage hashes of existing jobs (content hashes of coarse.ply) stay valid.
+    Without ``scalars`` the header is the one the add-on has always written: the same mesh gives the
+    same bytes, so the stage hashes of existing jobs (content hashes of coarse.ply) stay valid.
     """
-    v = np.ascontiguousarray(np.asarray(vertices, dtype="<f8").reshape(-1, 3))
+    v = np.asarray(vertices, dtype="<f8").reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    names = list(scalars or {})
+    vrec = np.zeros(len(v), dtype=[("p", "<f8", (3,))] + [(n, "<f4") for n in names])
+    vrec["p"] = v
+    for n in names:
+        vrec[n] = np.asarray(scalars[n], dtype=np.float32).reshape(len(v))
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment MeshRefine (Blender add-on)\n"
         f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
-        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+        + "".join(f"property float {n}\n" for n in names)
+        + f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
     )
     rec = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     rec["n"] = 3
     rec["i"] = f
-    return header.encode("ascii") + v.tobytes() + rec.tobytes()
+    return header.encode("ascii") + vrec.tobytes() + rec.tobytes()
 
 
 def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -73,7 +80,33 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{p.name} is not a readable PLY mesh ({e})", "rerun the stage that writes it") from e
 
 
+def read_ply_vertex_property(path: str | Path, name: str) -> np.ndarray | None:
+    """The scalar vertex property ``name`` of a PLY file as (V,) float64, or None when it has none."""
+    p = Path(path)
+    try:
+        verts = _elements(p.read_bytes()).get("vertex")
+    except OSError as e:
+        raise InputError(f"cannot read {p}: {e.strerror or e}", "check the path") from e
+    except (ValueError, IndexError, KeyError) as e:
+        raise InputError(f"{p.name} is not a readable PLY file ({e})", "export it again as PLY") from e
+    if verts is None or name not in verts:
+        return None
+    return np.asarray(verts[name], dtype=np.float64)
+
+
 def _parse(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    out = _elements(data)
+    verts = out.get("vertex")
+    if verts is None:
+        raise ValueError("no vertex element")
+    v = np.stack([verts["x"], verts["y"], verts["z"]], axis=1).astype(np.float64)
+    face = out.get("face", {})
+    polys = face.get("vertex_indices", face.get("vertex_index", []))
+    return v, _triangulate(polys)
+
+
+def _elements(data: bytes) -> dict:
+    """Every element of a PLY file: element name → property name → values."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise ValueError("no PLY header")
@@ -99,13 +132,7 @@ def _parse(data: bytes) -> tuple[np.ndarray, np.ndarray]:
     else:
         order = "<" if fmt == "binary_little_endian" else ">"
         out = _parse_binary(data, body_start, elements, order)
-    verts = out.get("vertex")
-    if verts is None:
-        raise ValueError("no vertex element")
-    v = np.stack([verts["x"], verts["y"], verts["z"]], axis=1).astype(np.float64)
-    face = out.get("face", {})
-    polys = face.get("vertex_indices", face.get("vertex_index", []))
-    return v, _triangulate(polys)
+    return out
 
 
 def _parse_binary(data: bytes, pos: int, elements: list[dict], order: str) -> dict:

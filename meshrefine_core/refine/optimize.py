@@ -29,6 +29,15 @@ from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses
 from .params import RefineParams
+from .region import (
+    BorderDistance,
+    border_points,
+    check_region,
+    fill_background,
+    fixed_edge_lengths,
+    pixel_weights,
+    step_scale,
+)
 from .robust import band_weights, blur, mask_consistency, normal_rotations, resample, residual_weights, rotation_degrees
 from .targets import RefineTargets
 from .views import ViewRenderer
@@ -116,6 +125,7 @@ def refine_mesh(
     cancel: CancelToken | None = None,
     snapshot: SnapshotCallback | None = None,
     device: str | torch.device | None = None,
+    region=None,
 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """Refine the coarse mesh (normalised frame) toward ``targets`` seen by ``rig``.
 
@@ -125,11 +135,21 @@ def refine_mesh(
     :func:`~meshrefine_core.remesh.repair.untangle`). Deterministic for
     ``params.seed`` on a given device. ``cancel`` is checked before every step
     (:class:`~meshrefine_core.job.errors.Cancelled` propagates). The inputs are not modified.
+
+    ``region`` (V,) weights in [0, 1] refines only part of the mesh (refine/region.py): the
+    vertices of weight 0 keep their positions exactly and the faces between them their topology,
+    the others' steps fade in over ``params.region_falloff`` from the border, and the loss counts
+    only the pixels where the region is visible. Without it, nothing of this runs.
     """
     p = params or RefineParams()
     dev = torch.device(device) if device is not None else targets.normals.device
     v0, f0 = _as_tensors(verts, faces, "cpu")
-    vm, fm, repair = make_manifold(v0.numpy(), f0.numpy())  # decimators leave folds and bowties
+    if region is None:
+        vm, fm, repair = make_manifold(v0.numpy(), f0.numpy())  # decimators leave folds and bowties
+    else:
+        w_in = check_region(region, len(v0))
+        vm, fm, repair, source = make_manifold(v0.numpy(), f0.numpy(), return_source=True)
+        w0 = w_in[torch.as_tensor(source, dtype=torch.int64)]
     if len(fm) == 0:
         raise InputError(
             "the coarse mesh has no usable faces (all degenerate or duplicated)",
@@ -156,9 +176,38 @@ def refine_mesh(
         return max(lo, min(hi, p.min_edge_px * rig.ortho_scale / res))
 
     opt = MeshOptimizer(
-        v0, f0, replace(p.optimizer, edge_len_lims=(floor_for(res_at(0)), hi), max_vertices=max(4, p.max_faces // 2))
+        v0,
+        f0,
+        replace(p.optimizer, edge_len_lims=(floor_for(res_at(0)), hi), max_vertices=max(4, p.max_faces // 2)),
+        attributes=None if region is None else w0.to(dev)[:, None],
     )
     topo = renderer.topology(opt.faces, opt.vertices.shape[0], opt.topology)
+    scale, region_bg, inside = None, {}, None  # the region's step scales, filled-in backgrounds, (V,) bool
+    if region is not None:
+        if not bool((w0 > 0).any()):
+            raise InputError(
+                "the region lost every vertex when the mesh was made manifold", "mark faces that have area"
+            )
+        fixed = (w0 <= 0).numpy()
+        border = BorderDistance(border_points(vm, fm, fixed))
+        kept = torch.as_tensor(fixed_edge_lengths(vm, fm, fixed, (lo, hi)), dtype=opt.ref_len.dtype, device=dev)
+        opt.ref_len = torch.where(torch.as_tensor(fixed, device=dev), kept, opt.ref_len)
+
+        def rescale() -> None:
+            nonlocal scale, inside
+            w = opt.attributes[:, 0]
+            inside = w > 0
+            scale = step_scale(w, border(opt.vertices.detach()), p.region_falloff)
+
+        def background(r: int) -> torch.Tensor:  # (6, r, r): the coarse region, filled into the background
+            if r not in region_bg:
+                with torch.no_grad():
+                    renderer.render(v0, f0, r, attribute=(w0.to(dev) > 0).float())
+                region_bg.clear()
+                region_bg[r] = fill_background(renderer.last_attribute, renderer.last_covered)
+            return region_bg[r]
+
+        rescale()
     log: list[dict] = []
     if repair.changed:
         log.append({"step": 0, "repair": asdict(repair)})
@@ -224,14 +273,26 @@ def refine_mesh(
             views, tgt_v, w_v = None, tgt, view_w
 
         opt.zero_grad()
+        bg = None if region is None else background(res)  # before the render: it renders too
         pred = renderer.render(
-            opt.vertices, opt.faces, res, views, topo, face_weight=p.face_normal_weight, crop_to=target_box[res]
+            opt.vertices,
+            opt.faces,
+            res,
+            views,
+            topo,
+            face_weight=p.face_normal_weight,
+            crop_to=target_box[res],
+            attribute=None if inside is None else inside.to(opt.vertices.dtype),
         )
         r0, r1, c0, c1 = renderer.last_box  # the window rendered: it holds the mesh and the targets' foreground
         tgt_v = tgt_v[:, r0:r1, c0:c1]
         w_pix = None  # a weighted L1, w·|p − t| = |w·p − w·t|: the loss's kernel multiplies pred by w
         if weights is not None:
             w_pix = (weighted[res][0] if views is None else weighted[res][0].index_select(0, views))[:, r0:r1, c0:c1]
+        if region is not None:  # only where the region is visible (or its silhouette may grow to)
+            bg = bg if views is None else bg.index_select(0, views)
+            w_reg = pixel_weights(renderer.last_attribute, renderer.last_covered, bg[:, r0:r1, c0:c1])
+            w_pix = w_reg if w_pix is None else w_pix * w_reg
         if p.warp_blur_px > 0 and res == full_res:
             sigma = p.warp_blur_px * res / REFERENCE_RESOLUTION
             if w_pix is not None:  # weigh before the blur
@@ -256,7 +317,7 @@ def refine_mesh(
             if p.unseen_smoothing > 0
             else None
         )
-        opt.step(lap, lr_scale_at(p, it))
+        opt.step(lap, lr_scale_at(p, it), step_scale=scale)
         terms = {"loss": total.detach(), **{k: x.detach() for k, x in parts.items()}}
 
         last = it == p.iters - 1
@@ -266,8 +327,10 @@ def refine_mesh(
         if (it + 1) % interval == 0 or last:
             if band is not None and ((it + 1) % (5 * p.remesh_interval) == 0 or last):
                 clamped = band.project_(opt.vertices.data)
-            opt.remesh()
+            opt.remesh(movable=inside)
             topo = renderer.topology(opt.faces, opt.vertices.shape[0], opt.topology)
+            if region is not None:
+                rescale()
         step = it + 1
         preview = None
         if snapshot is not None and p.snapshot_every > 0 and (step % p.snapshot_every == 0 or last):
@@ -277,10 +340,13 @@ def refine_mesh(
 
     if p.iters == 0:
         emit(0, {})
+    if region is not None:
+        record["region"] = {"inside": int(inside.sum()), "fixed": int((~inside).sum())}
     log[-1].update(record)
     v_out = opt.vertices.detach().cpu().numpy().astype(np.float64)
     f_out = opt.faces.cpu().numpy().astype(np.int64)
     if p.untangle_rounds > 0 and p.iters > 0:
-        v_out, crossed, left = untangle(v_out, f_out, rounds=p.untangle_rounds)
+        movable = None if inside is None else inside.cpu().numpy()
+        v_out, crossed, left = untangle(v_out, f_out, rounds=p.untangle_rounds, movable=movable)
         log[-1].update(self_intersections=crossed, after_untangle=left)
     return v_out.astype(np.float32), f_out, log

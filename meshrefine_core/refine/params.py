@@ -83,6 +83,9 @@ class RefineParams(Params):
     #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
     #: 256² view) during the full-resolution steps (0: off)
     warp_blur_px: float = bounded(0.0, 0, 16)
+    #: localized refinement (refine/region.py; only with a region): the width, in units of the bbox
+    #: diagonal, of the band just inside the region's border over which the step fades to 0
+    region_falloff: float = bounded(0.05, 0, 1)
     # reporting
     log_every: int = bounded(10, 1, 1_000_000)
     snapshot_every: int = bounded(100, 0, 1_000_000, help="0: no previews")

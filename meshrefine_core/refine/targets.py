@@ -67,21 +67,24 @@ class RefineTargets:
         return cls(n, m.clamp(0.0, 1.0))
 
     @classmethod
-    def from_folder(cls, folder: str | Path, device="cpu") -> "RefineTargets":
-        """Read ``normal_XX.png`` (+ ``mask_XX.png`` where present, else the normal's alpha)."""
+    def from_folder(cls, folder: str | Path, device="cpu", prefix: str = "") -> "RefineTargets":
+        """Read ``normal_XX.png`` (+ ``mask_XX.png`` where present, else the normal's alpha); with
+        ``prefix``, ``{prefix}normal_XX.png`` and ``{prefix}mask_XX.png`` (a region's composited targets)."""
         from ..job.images import read_mask_png, read_normal_png
 
         folder = Path(folder)
         normals, masks = [], []
         for i in range(N_VIEWS):
-            npath = folder / f"normal_{i:02d}.png"
+            npath = folder / f"{prefix}normal_{i:02d}.png"
             if not npath.exists():
                 raise JobDirError(
                     f"missing target normal image {npath}",
-                    "run the multiview stage first, or put six normal_XX.png files there",
+                    "run the masks stage (a region's targets)"
+                    if prefix
+                    else "run the multiview stage first, or put six normal_XX.png files there",
                 )
             n, alpha = read_normal_png(npath)
-            mpath = folder / f"mask_{i:02d}.png"
+            mpath = folder / f"{prefix}mask_{i:02d}.png"
             m = read_mask_png(mpath) if mpath.exists() else alpha
             if m.shape != n.shape[:2]:
                 raise InputError(

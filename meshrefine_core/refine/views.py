@@ -80,6 +80,7 @@ class ViewRenderer:
         cull_backfaces: bool = False,
         face_weight: float = 0.0,
         crop_to: tuple[int, int, int, int] | None = None,
+        attribute: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, H, W, 4) [normal·mask (start frame), mask] of ``views`` (indices; default all six).
 
@@ -89,6 +90,8 @@ class ViewRenderer:
         window holding that box and the whole mesh (3 px margin) is rendered: outside it the
         image is background anyway, and every per-pixel pass, forward and backward, shrinks.
         ``last_box`` is the window rendered (the full image without ``crop_to``).
+        With ``attribute`` (V,) (e.g. a region weight, refine/region.py) its interpolation, without
+        gradients or antialiasing, is ``last_attribute`` (B, H, W) and the covered pixels ``last_covered``.
         """
         mvp = self.mvp if views is None else self.mvp.index_select(0, views)
         h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
@@ -115,6 +118,11 @@ class ViewRenderer:
         nc = self.to_start @ nc  # world -> start-view camera frame
         normals = to_image(nc, cache)
         mask = (cache.ids > 0).to(normals.dtype).view(*cache.shape, 1)
+        if attribute is not None:
+            with torch.no_grad():
+                vals = interpolate_compact(attribute.detach().reshape(-1, 1).to(normals.dtype), cache)
+                self.last_attribute = to_image(vals, cache)[..., 0]
+            self.last_covered = (cache.ids > 0).view(*cache.shape)
         if topology is None:
             topology = mesh_topology(faces, verts.shape[0])
         normals, mask = antialias_compact([normals, mask], cache, pos, faces, topology)

@@ -177,8 +177,10 @@ def flip_edges(
     faces: torch.Tensor,
     topo: Topology,
     crease_cos: float = 0.5,
+    allowed: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, int]:
-    """Flip an independent set of interior edges toward valence 6 (4 on boundaries).
+    """Flip an independent set of interior edges toward valence 6 (4 on boundaries); only the
+    edges ``allowed`` (E,) marks, when given.
 
     A flip must lower Σ (valence − target)², or turn a sliver (quality < 0.1) into two
     clearly better faces. It is refused where the two faces meet at a crease (cos of
@@ -187,6 +189,8 @@ def flip_edges(
     The chosen flips touch pairwise disjoint vertex quads. Returns (faces, count).
     """
     interior = topo.edge_count == 2
+    if allowed is not None:
+        interior = interior & allowed
     if not bool(interior.any()):
         return faces, 0
     val = topo.vertex_valence()

@@ -74,8 +74,12 @@ class MeshOptimizer:
         vertices: torch.Tensor,
         faces: torch.Tensor,
         params: MeshOptimizerParams | None = None,
+        attributes: torch.Tensor | None = None,
         **overrides,
     ):
+        """``attributes`` (V, K), optional: rows of the caller's own that follow the vertices
+        through :meth:`remesh` (mean of the two source rows for a new or merged vertex), e.g. a
+        region weight (refine/region.py); :attr:`attributes` holds the current ones."""
         p = replace(params or MeshOptimizerParams(), **overrides)
         if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
             raise InputError("vertices must be (V, 3) and faces (F, 3)", "pass a triangle mesh")
@@ -91,6 +95,7 @@ class MeshOptimizer:
         self.m2 = torch.zeros(V, dtype=dt, device=dev)
         self.nu = torch.zeros(V, dtype=dt, device=dev)
         self.ref_len = torch.full((V,), float(p.edge_len_lims[1]), dtype=dt, device=dev)
+        self.attributes = None if attributes is None else attributes.detach().to(dt).reshape(V, -1).clone()
         self.step_count = 0
         self.last_stats = RemeshStats()
         self._update_laplacian_pairs()
@@ -126,12 +131,16 @@ class MeshOptimizer:
 
     # -- update -----------------------------------------------------------------
     @torch.no_grad()
-    def step(self, laplacian_scale: torch.Tensor | None = None, lr_scale: float = 1.0) -> None:
+    def step(
+        self, laplacian_scale: torch.Tensor | None = None, lr_scale: float = 1.0, step_scale: torch.Tensor | None = None
+    ) -> None:
         """Apply one update from ``vertices.grad`` (missing gradient = zero).
 
         ``laplacian_scale`` (V,) optionally multiplies the Laplacian weight per vertex (e.g.
         more smoothing where the views see the surface poorly); ``lr_scale`` multiplies the
-        learning rate (a decay schedule lets the vertices settle at the end).
+        learning rate (a decay schedule lets the vertices settle at the end). ``step_scale`` (V,)
+        in [0, 1] multiplies each vertex's step: a vertex at 0 keeps its position bit for bit and
+        its reference edge length.
         """
         p = self.params
         eps = 1e-8
@@ -153,14 +162,25 @@ class MeshOptimizer:
         else:
             self.nu.copy_(speed)
         lr = p.lr * lr_scale * min(1.0, t * (1.0 - p.betas[0]) / p.ramp)
-        v.sub_(velocity * self.ref_len[:, None] * lr)
         nu = self.nu if p.local_edgelen else self.nu.mean()
-        self.ref_len.mul_(1.0 + (nu - p.nu_ref) * p.gain).clamp_(*p.edge_len_lims)
+        if step_scale is None:
+            v.sub_(velocity * self.ref_len[:, None] * lr)
+            self.ref_len.mul_(1.0 + (nu - p.nu_ref) * p.gain).clamp_(*p.edge_len_lims)
+            return
+        still = step_scale <= 0
+        delta = velocity * self.ref_len[:, None] * (lr * step_scale)[:, None]
+        v.sub_(torch.where(still[:, None], torch.zeros_like(delta), delta))
+        ref = (self.ref_len * (1.0 + (nu - p.nu_ref) * p.gain)).clamp_(*p.edge_len_lims)
+        self.ref_len = torch.where(still, self.ref_len, ref)
 
     @torch.no_grad()
-    def remesh(self, flip: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-        """Remesh toward the reference lengths; state rows follow their vertices."""
-        attrs = torch.cat([self.m1, self.m2[:, None], self.nu[:, None]], 1)
+    def remesh(self, flip: bool = True, movable: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Remesh toward the reference lengths; state rows (and :attr:`attributes`) follow their
+        vertices. ``movable`` (V,) bool confines the operations (:func:`remesh`)."""
+        cols = [self.m1, self.m2[:, None], self.nu[:, None]]
+        if self.attributes is not None:
+            cols.append(self.attributes)
+        attrs = torch.cat(cols, 1)
         v, f, ref, attrs, self.last_stats = remesh(
             self.vertices.detach(),
             self.faces,
@@ -169,10 +189,13 @@ class MeshOptimizer:
             tol=self.params.edge_len_tol,
             flip=flip,
             max_vertices=self.params.max_vertices,
+            movable=movable,
         )
         self.vertices = v.requires_grad_()
         self.faces = f
         self.m1, self.m2, self.nu = attrs[:, :3].contiguous(), attrs[:, 3].contiguous(), attrs[:, 4].contiguous()
+        if self.attributes is not None:
+            self.attributes = attrs[:, 5:].contiguous()
         self.ref_len = ref
         self._update_laplacian_pairs()
         return self.vertices, self.faces

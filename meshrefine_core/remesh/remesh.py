@@ -63,12 +63,19 @@ def remesh(
     flip: bool = True,
     max_vertices: int = 1_000_000,
     split_rounds: int = 1,
+    movable: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, RemeshStats]:
     """Remesh toward the per-vertex target ``edge_length`` (V,) (or one float).
 
     Returns (vertices, faces, edge_length, attributes, stats); ``attributes`` (V, D) rows
     are carried along (mean of the two source rows for new or merged vertices). The inputs
     are not modified.
+
+    ``movable`` (V,) bool confines the pass to a region: an edge collapses or flips only when
+    both its ends are movable, and splits only when one is (its new vertex is movable), so a
+    vertex that is not movable never moves and a face with no movable corner is never changed.
+    The result's movable vertices are those whose carried rows came from movable ones: give the
+    region as an attribute column to follow it (refine/region.py).
     """
     V = vertices.shape[0]
     if not torch.is_tensor(edge_length):
@@ -85,6 +92,9 @@ def remesh(
     elen = _edge_lengths(pos, topo.edges)
     shortness = (1.0 - elen / min_len[topo.edges].mean(1)).clamp_min(0.0)
     prio = shortness + face_collapse_priority(pos, faces, topo, min_len)
+    if movable is not None:
+        movable = movable.to(torch.bool)
+        prio = prio * (movable[topo.edges[:, 0]] & movable[topo.edges[:, 1]]).to(prio.dtype)
     data, faces, stats.collapsed = collapse_edges(data, faces, topo, prio)
 
     for i in range(split_rounds):
@@ -99,14 +109,19 @@ def remesh(
         # Splitting a folded face would only multiply the fold: leave it to the collapses.
         fold = folded_faces(pos, faces)
         prio[topo.face_edges[fold].reshape(-1)] = 0.0
+        if movable is not None:
+            prio = prio * (movable[topo.edges[:, 0]] | movable[topo.edges[:, 1]]).to(prio.dtype)
         data, faces, n = split_edges(data, faces, topo, prio)
         stats.split += n
+        if movable is not None and n:  # the new vertices, appended, lie on edges with a movable end
+            movable = torch.cat([movable, movable.new_ones(n)])
         if n == 0:
             break
 
     if flip:
         topo = build_topology(faces, data.shape[0])
-        faces, stats.flipped = flip_edges(data[:, :3], faces, topo)
+        allowed = None if movable is None else movable[topo.edges[:, 0]] & movable[topo.edges[:, 1]]
+        faces, stats.flipped = flip_edges(data[:, :3], faces, topo, allowed=allowed)
 
     data, faces, _ = remove_unused_vertices(data, faces)
     attrs = data[:, 4:] if attributes is not None else None

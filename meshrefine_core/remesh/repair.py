@@ -39,8 +39,9 @@ class RepairReport:
         )
 
 
-def make_manifold(vertices, faces) -> tuple[np.ndarray, np.ndarray, RepairReport]:
-    """Return (vertices, faces, report) of a manifold, consistently oriented version. Inputs are not modified."""
+def make_manifold(vertices, faces, return_source: bool = False):
+    """Return (vertices, faces, report) of a manifold, consistently oriented version (and with
+    ``return_source`` each output vertex's input index, to carry per-vertex data). Inputs are not modified."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     rep = RepairReport()
@@ -53,7 +54,7 @@ def make_manifold(vertices, faces) -> tuple[np.ndarray, np.ndarray, RepairReport
     f = f[~dup]
     F, V = len(f), len(v)
     if F == 0:
-        return v[:0], f, rep
+        return (v[:0], f, rep, np.zeros(0, np.int64)) if return_source else (v[:0], f, rep)
 
     # Half-edge h = 3 f + k runs corner k -> k + 1; corner id = 3 f + k (vertex f[k]).
     a = f.reshape(-1)
@@ -82,12 +83,17 @@ def make_manifold(vertices, faces) -> tuple[np.ndarray, np.ndarray, RepairReport
     new_id = new_id.reshape(-1)
     rep.split_vertices = int(len(pairs) - len(np.unique(pairs[:, 0])))
     rep.unreferenced_vertices = int(V - len(np.unique(pairs[:, 0])))
+    if return_source:
+        return v[pairs[:, 0]], new_id.reshape(F, 3), rep, pairs[:, 0]
     return v[pairs[:, 0]], new_id.reshape(F, 3), rep
 
 
-def untangle(vertices, faces, rounds: int = 20, step: float = 0.5, ring: int = 1) -> tuple[np.ndarray, int, int]:
+def untangle(
+    vertices, faces, rounds: int = 20, step: float = 0.5, ring: int = 1, movable=None
+) -> tuple[np.ndarray, int, int]:
     """Smooth self-intersections away: the vertices of crossing faces (and ``ring`` rings around
-    them) move ``step`` of the way to their neighbours' mean, until none cross or ``rounds`` ran.
+    them) move ``step`` of the way to their neighbours' mean, until none cross or ``rounds`` ran;
+    with ``movable`` (V,) bool only those vertices move.
 
     Local pleats left by an optimisation are a few faces wide; this flattens exactly them and
     leaves the rest of the surface alone. Returns (vertices, crossings before, crossings after).
@@ -110,6 +116,8 @@ def untangle(vertices, faces, rounds: int = 20, step: float = 0.5, ring: int = 1
         sel[f[pairs.reshape(-1)].reshape(-1)] = True
         for _ in range(ring):
             sel |= np.asarray(adj @ sel.astype(np.float64)).ravel() > 0
+        if movable is not None:
+            sel &= np.asarray(movable, bool)
         mean = (adj @ v) / np.maximum(deg, 1)[:, None]
         v[sel] += step * (mean[sel] - v[sel])
         pairs = self_intersecting_pairs(v, f)

@@ -19,6 +19,12 @@ silhouette both show the object). A view over ``distrust_share`` in either, or u
 ``info.views``; ``multiview/consistency_XX.png`` shows each view's mask (grey), its unexplained
 pixels (red) and its missing ones (blue), framed in red when distrusted. Without ``cameras.json``
 (a job made outside the pipeline) the check is skipped and ``info.consistency`` says so.
+
+With a region (``region.npy``, mesh/region.py) the stage also writes stage 3's targets,
+``multiview/target_normal_XX.png`` + ``target_mask_XX.png``: the generated normals and masks where
+the region is seen, the coarse mesh's own renders (``render/normal_XX.png``) elsewhere, blended over
+the band of ``region_falloff`` just inside the region's border (refine/region.py ``composite``);
+without one it removes them. The refine stage reads them whenever the job has a region.
 """
 
 from __future__ import annotations
@@ -31,7 +37,14 @@ import numpy as np
 from ..job.cameras import N_VIEWS, VIEW_NAMES, CameraRig
 from ..job.errors import InputError, ModelError
 from ..job.folder import view_file
-from ..job.images import read_mask_png, read_rgb_png, write_mask_png, write_rgb_png
+from ..job.images import (
+    read_mask_png,
+    read_normal_png,
+    read_rgb_png,
+    write_mask_png,
+    write_normal_png,
+    write_rgb_png,
+)
 from ..job.params import Params, bounded, choice
 from ..pipelines.masks import box_mask, iou, load_sam, mask_box, sam_object_mask, threshold_mask
 
@@ -58,6 +71,9 @@ class MaskParams(Params):
     #: the consistency check's lengths in pixels of a 256² view (refine/robust.py mask_consistency)
     consistency_tolerance_px: int = bounded(1, 0, 64)
     consistency_inset_px: int = bounded(3, 0, 64)
+    #: with a region: the band (units of the bbox diagonal) over which the composited targets blend
+    #: from the generated views to the coarse renders (as refine.region_falloff blends the steps)
+    region_falloff: float = bounded(0.05, 0, 1)
 
 
 #: preview colours (RGB): the mask, its pixels the other views cannot explain, the missing ones, the frame
@@ -112,6 +128,7 @@ def run(ctx) -> dict:
         )
     info = {"method": method, "fallback": seg is None, "params": asdict(p), "views": per_view}
     info.update(check_consistency(ctx, p, per_view))
+    info.update(composite_region(ctx, p))
     if seg is None:
         info["fallback_reason"] = reason or "method = threshold was requested"
         info["fallback"] = p.method == "auto"
@@ -169,3 +186,40 @@ def check_consistency(ctx, p: MaskParams, per_view: list[dict]) -> dict:
     if distrusted:
         ctx.log(f"masks: distrusted views (inconsistent with the others or the coarse mesh): {', '.join(distrusted)}")
     return {"distrusted": distrusted, "consistency": "checked"}
+
+
+def composite_region(ctx, p: MaskParams) -> dict:
+    """With a region, write stage 3's composited targets (module docstring); without one, remove
+    stale ones. Returns the info key ``region``."""
+    import torch
+
+    from ..mesh.region import REGION_FILE, read_job_region
+    from ..refine.region import composite, region_images
+    from .prepare import load_coarse
+
+    files = [ctx.path(f"multiview/target_{kind}") for kind in ("normal", "mask")]
+    if not ctx.path(REGION_FILE).exists():
+        for i in range(N_VIEWS):
+            for f in files:
+                f.with_name(view_file(f.name, i)).unlink(missing_ok=True)
+        return {"region": None}
+    verts, faces = load_coarse(ctx.job)
+    weights = read_job_region(ctx.path(REGION_FILE), len(verts))
+    rig = CameraRig.load(ctx.path("cameras.json"))
+    gen_n, gen_m, coarse_n, coarse_m = [], [], [], []
+    for i in range(N_VIEWS):
+        n, _ = read_normal_png(ctx.path(f"multiview/{view_file('normal', i)}"))
+        cn, ca = read_normal_png(ctx.path(f"render/{view_file('normal', i)}"))
+        gen_n.append(n)
+        gen_m.append(read_mask_png(ctx.path(f"multiview/{view_file('mask', i)}")))
+        coarse_n.append(cn)
+        coarse_m.append(read_mask_png(ctx.path(f"render/{view_file('mask', i)}")))
+    t = lambda xs: torch.as_tensor(np.stack(xs), dtype=torch.float32)  # noqa: E731
+    blend = region_images(verts, faces, weights, rig, gen_m[0].shape[0], p.region_falloff)
+    normals, masks = composite(t(gen_n), t(gen_m), t(coarse_n), t(coarse_m), blend)
+    for i in range(N_VIEWS):
+        write_normal_png(ctx.path(f"multiview/{view_file('target_normal', i)}"), normals[i].numpy(), masks[i].numpy())
+        write_mask_png(ctx.path(f"multiview/{view_file('target_mask', i)}"), masks[i].numpy())
+    share = [round(float(b[m > 0.5].mean()) if (m > 0.5).any() else 0.0, 4) for b, m in zip(blend, masks)]
+    ctx.log(f"masks: region targets composited (region share of each view's mask: {share})")
+    return {"region": {"vertices": int((weights > 0).sum()), "view_share": share}}

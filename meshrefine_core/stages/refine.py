@@ -2,7 +2,8 @@
 
 Reads ``coarse.ply``, ``cameras.json`` and ``multiview/normal_XX.png`` + ``multiview/mask_XX.png``
 (``params["refine"]["targets"] = "render"`` reads ``render/`` instead: the coarse mesh's own
-renders, for checks). Writes ``refine/refined.ply`` (normalised frame), ``refine/refined_world.ply``
+renders, for checks). With a region (``region.npy``) only that part moves (refine/region.py) and
+the targets are the masks stage's composites, ``multiview/target_normal_XX.png`` + ``target_mask_XX.png``. Writes ``refine/refined.ply`` (normalised frame), ``refine/refined_world.ply``
 (the object's place and size, from job.json's normalisation), ``refine/log.jsonl`` and
 ``refine/previews/preview.ply`` (overwritten every ``snapshot_every`` steps). Every file is
 written atomically, so a cancelled or killed run never leaves a half-written mesh.
@@ -22,6 +23,7 @@ from ..job.folder import atomic_write_text
 from ..job.params import choice
 from ..mesh import backend
 from ..mesh.io import save_mesh
+from ..mesh.region import REGION_FILE, read_job_region
 from ..refine.optimize import refine_mesh
 from ..refine.params import RefineParams
 from ..refine.targets import RefineTargets
@@ -54,7 +56,10 @@ def run(ctx) -> dict:
     folder = p.targets
     verts, faces = load_coarse(ctx.job)
     rig = CameraRig.load(ctx.path("cameras.json"))
-    targets = RefineTargets.from_folder(ctx.path(folder), device=ctx.device)
+    region = read_job_region(ctx.path(REGION_FILE), len(verts))
+    # a region's targets are the masks stage's composites (generated inside, the coarse renders outside)
+    prefix = "target_" if region is not None and folder == "multiview" else ""
+    targets = RefineTargets.from_folder(ctx.path(folder), device=ctx.device, prefix=prefix)
     out_dir = ctx.path("refine")
     (out_dir / "previews").mkdir(parents=True, exist_ok=True)
     preview_path = out_dir / "previews" / "preview.ply"
@@ -63,11 +68,21 @@ def run(ctx) -> dict:
         save_mesh(trimesh.Trimesh(v, f, process=False), preview_path)
         return str(preview_path)
 
-    ctx.log(f"refine: {len(faces)} faces, {p.iters} iterations, targets from {folder}/")
+    where = f", region of {int((region > 0).sum())} vertices" if region is not None else ""
+    ctx.log(f"refine: {len(faces)} faces, {p.iters} iterations, targets from {folder}/{prefix}*{where}")
     if str(ctx.device).startswith("cpu") and backend.enabled() and not kernels_ready():
         ctx.report(0, p.iters, COMPILING)
     v, f, log = refine_mesh(
-        verts, faces, targets, rig, p, progress=ctx.progress, cancel=ctx.cancel, snapshot=snapshot, device=ctx.device
+        verts,
+        faces,
+        targets,
+        rig,
+        p,
+        progress=ctx.progress,
+        cancel=ctx.cancel,
+        snapshot=snapshot,
+        device=ctx.device,
+        region=region,
     )
     mesh = trimesh.Trimesh(v, f, process=False)
     save_mesh(mesh, out_dir / "refined.ply")
@@ -83,4 +98,5 @@ def run(ctx) -> dict:
         "targets": folder,
         "loss": last.get("loss"),
         "seconds": last.get("seconds"),
+        "region": last.get("region"),
     }

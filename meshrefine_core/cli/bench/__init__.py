@@ -10,6 +10,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
     from ...job.device import resolve_device
     from ...job.errors import EXIT_ERROR, EXIT_OK
     from ...job.params import parse_overrides
+    from ...mesh.region import parse_box
     from ...refine import RefineParams
     from .refine import bench_refine
 
@@ -22,6 +23,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         perturb=args.perturb,
         perturb_seed=args.perturb_seed,
         params=RefineParams.from_params(parse_overrides(args.set)),
+        region=parse_box(args.region) if args.region else None,
     )
     failed = [r["mesh"] for r in rows if r.get("error")]
     if failed:

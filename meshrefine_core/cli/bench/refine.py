@@ -112,18 +112,32 @@ def _samples(v, f, n, seed):
 
 
 def surface_metrics(
-    v_ref, f_ref, v, f, samples: int = 100_000, seed: int = 0, near: Callable[[np.ndarray], np.ndarray] | None = None
+    v_ref,
+    f_ref,
+    v,
+    f,
+    samples: int = 100_000,
+    seed: int = 0,
+    near: Callable[[np.ndarray], np.ndarray] | None = None,
+    within: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict:
     """Chamfer-L1 ×100, normal consistency, F-scores (τ 0.01, 0.005, in %), flipped share, watertight,
     self-intersecting face pairs, faces; the 99th percentile of both directions' distances ×100
     (``p99``), and with ``near`` (points (N, 3) → bool, e.g. :func:`fault_test`) the same over the
-    samples of either mesh it selects (``near_p99``, ``near_points``)."""
+    samples of either mesh it selects (``near_p99``, ``near_points``). With ``within`` (points →
+    bool, e.g. inside a region's box) every distance and normal term is taken over the samples of
+    either mesh it selects alone (their nearest points may lie anywhere on the other mesh); the
+    mesh-wide checks (watertight, self-intersections, faces) stay whole."""
     pr, nr = _samples(v_ref, f_ref, samples, seed)
     pm, nm = _samples(v, f, samples, seed + 1)
     d_mr, i_mr = cKDTree(pr).query(pm, workers=1)  # mesh -> reference (precision)
     d_rm, i_rm = cKDTree(pm).query(pr, workers=1)  # reference -> mesh (recall)
     dots_m = (nm * nr[i_mr]).sum(1)
     dots_r = (nr * nm[i_rm]).sum(1)
+    if within is not None:
+        sel_m, sel_r = within(pm), within(pr)
+        pm, d_mr, dots_m = pm[sel_m], d_mr[sel_m], dots_m[sel_m]
+        pr, d_rm, dots_r = pr[sel_r], d_rm[sel_r], dots_r[sel_r]
     out = {
         "chamfer": float(50.0 * (d_mr.mean() + d_rm.mean())),
         "nc": float(0.5 * (np.abs(dots_m).mean() + np.abs(dots_r).mean())),
@@ -183,11 +197,15 @@ def bench_one(
     log: Callable[[str], None] | None = None,
     samples: int = 100_000,
     perturb_seed: int = 0,
+    region: Sequence[float] | None = None,
 ) -> dict:
     """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row.
 
     ``perturb``: the perturbation kinds (``"warp,mask-drop"``, a list, ``"all"``; True: rotate and
-    noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``."""
+    noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``.
+    ``region``: a box (x0, y0, z0, x1, y1, z1) in the normalised frame: the row's run is the whole
+    mesh's, and ``row["region"]`` adds a run of the coarse vertices inside the box alone
+    (:func:`region_record`)."""
     from ...refine import RefineParams, RefineTargets, refine_mesh, render_targets
 
     name = Path(path).stem
@@ -212,6 +230,8 @@ def bench_one(
     else:
         raise InputError(f"unknown coarse input {coarse!r}", "use decimate or hull")
     p = replace(params or RefineParams(), iters=int(iters))
+    if region is not None:  # what a job gives stage 3 (coarse.ply is read as float32), for both runs
+        v_c = v_c.astype(np.float32)
     t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device)
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
@@ -233,9 +253,75 @@ def bench_one(
         "threads": torch.get_num_threads(),
         "params": changed_params(p),
     }
+    if region is not None:
+        row["region"] = region_record(
+            (v_gt, f_gt), (v_c, f_c), (v_r, f_r), seconds, region, targets, rig, p, device, samples
+        )
     if log:
         log(format_row(row))
     return row
+
+
+def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device, samples) -> dict:
+    """``row["region"]``: the coarse vertices inside ``box`` refined alone; the metrics restricted to
+    the box (:func:`surface_metrics` ``within``) of the coarse input, that run and the whole-mesh
+    run; the largest distance from a fixed coarse vertex to the nearest result vertex (units of the
+    diagonal, 1 here); the dihedral angles of the edges within ``region_falloff`` of the border
+    (mean and p95, degrees) of both runs; the runs' seconds."""
+    from ...mesh.region import box_weights
+    from ...refine import refine_mesh
+
+    (v_gt, f_gt), (v_c, f_c), (v_w, f_w) = gt, coarse, whole
+    w = box_weights(v_c, box)
+    t = time.perf_counter()
+    v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device, region=w)
+    seconds = time.perf_counter() - t
+    lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
+
+    def inside(x: np.ndarray) -> np.ndarray:
+        return ((x >= lo) & (x <= hi)).all(1)
+
+    out = {
+        "box": [float(x) for x in box],
+        "vertices_inside": int(w.sum()),
+        "vertices_fixed": int((w == 0).sum()),
+        "coarse": surface_metrics(v_gt, f_gt, v_c, f_c, samples, within=inside),
+        "refined": surface_metrics(v_gt, f_gt, v_r, f_r, samples, within=inside),
+        "whole": surface_metrics(v_gt, f_gt, v_w, f_w, samples, within=inside),
+        "outside_max_displacement": float(cKDTree(v_r).query(v_c[w == 0], workers=1)[0].max())
+        if (w == 0).any()
+        else 0.0,
+        "seconds": round(seconds, 2),
+        "whole_seconds": round(whole_seconds, 2),
+    }
+    c0, cr, cw = out["coarse"]["chamfer"], out["refined"]["chamfer"], out["whole"]["chamfer"]
+    out["improvement_share"] = round((c0 - cr) / (c0 - cw), 3) if c0 > cw else None
+    out["band"] = band_angles(v_c, f_c, w, p.region_falloff, {"refined": (v_r, f_r), "whole": (v_w, f_w)})
+    return out
+
+
+def band_angles(v_c, f_c, w, width: float, meshes: dict) -> dict:
+    """Per mesh, the mean and 95th percentile dihedral angle (degrees) of its edges whose midpoint
+    lies within ``width`` of the region's border (the fixed coarse surface, refine/region.py
+    ``border_points``; both sides): a step or crease at the border shows as larger angles."""
+    from ...refine.region import border_points
+
+    border = border_points(v_c, f_c, w == 0)
+    if not len(border):
+        return {}
+    tree = cKDTree(border)
+    out = {}
+    for name, (v, f) in meshes.items():
+        m = trimesh.Trimesh(v, f, process=False)
+        e = m.face_adjacency_edges
+        mid = 0.5 * (m.vertices[e[:, 0]] + m.vertices[e[:, 1]])
+        ang = np.degrees(m.face_adjacency_angles[tree.query(mid, workers=1)[0] <= max(width, 1e-9)])
+        out[name] = {
+            "edges": int(len(ang)),
+            "mean_deg": round(float(ang.mean()), 2) if len(ang) else None,
+            "p95_deg": round(float(np.percentile(ang, 95)), 2) if len(ang) else None,
+        }
+    return out
 
 
 def changed_params(p) -> dict:
@@ -324,6 +410,23 @@ def format_row(r: dict) -> str:
             f"{m.get('self_intersections', -1):>6} {m['faces']:>7} {m.get('p99', 0):>6.2f} "
             f"{m['near_p99'] if m.get('near_p99') is not None else 0:>6.2f} {tail}"
         )
+    reg = r.get("region")
+    if reg:
+        for kind in ("coarse", "refined", "whole"):
+            m = reg[kind]
+            sec = reg["seconds"] if kind == "refined" else reg["whole_seconds"] if kind == "whole" else None
+            lines.append(
+                f"{'  in box':<15} {kind:>7} {m['chamfer']:>8.3f} {m['nc']:>6.3f} {m['f1']:>6.1f} {m['f05']:>6.1f} "
+                f"{100 * m['flipped']:>6.2f} {'y' if m['watertight'] else 'n':>3} {m['self_intersections']:>6} "
+                f"{m['faces']:>7} {m['p99']:>6.2f} {'':>6} " + (f"{sec:>7.1f}" if sec is not None else "")
+            )
+        band = reg.get("band", {})
+        lines.append(
+            f"{'':<15} region: {reg['vertices_inside']} of {reg['vertices_inside'] + reg['vertices_fixed']} coarse "
+            f"vertices, improvement {reg['improvement_share']} of the whole run's, outside max displacement "
+            f"{reg['outside_max_displacement']:.2e}, band dihedral p95 "
+            + ", ".join(f"{k} {b['p95_deg']}" for k, b in band.items())
+        )
     return "\n".join(lines)
 
 
@@ -338,6 +441,7 @@ def bench_refine(
     log: Callable[[str], None] = print,
     samples: int = 100_000,
     perturb_seed: int = 0,
+    region: Sequence[float] | None = None,
 ) -> list[dict]:
     """Benchmark refinement on ``meshes`` (default the shared meshes); prints a table, returns the rows.
 
@@ -355,7 +459,7 @@ def bench_refine(
     rows: list[dict] = []
     for pth in paths:
         try:
-            rows.append(bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed))
+            rows.append(bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region))
         except Exception as e:  # noqa: BLE001 - one bad mesh is a failed row, not the end of the benchmark
             rows.append(failed_row(pth, e, iters, coarse, kinds, device, perturb_seed))
             log(format_row(rows[-1]))
@@ -384,4 +488,5 @@ JSON_KEYS = (
     "device",
     "threads",
     "params",
+    "region",
 )

@@ -1,0 +1,228 @@
+"""Localized refinement (refine/region.py, mesh/region.py, docs/refine.md "Localized refinement"):
+fixed vertices stay bit for bit, the remesher leaves the fixed faces alone, the region file's
+round trip, checks and hashing, the composited targets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from meshrefine_core.job.cameras import CameraRig
+from meshrefine_core.job.errors import InputError
+from meshrefine_core.mesh.ply import encode_ply
+from meshrefine_core.mesh.region import (
+    REGION_FILE,
+    box_weights,
+    carry_weights,
+    check_weights,
+    load_weights,
+    parse_box,
+    read_job_region,
+    write_job_region,
+)
+from meshrefine_core.refine import RefineParams, RefineTargets, refine_mesh, render_targets
+from meshrefine_core.refine.region import composite, falloff, region_images, step_scale
+from meshrefine_core.remesh.remesh import remesh
+
+RES = 64
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest
+
+
+def _bumpy_sphere(sub: int = 4):
+    m = trimesh.creation.icosphere(sub)
+    d = m.vertices
+    r = 0.35 + 0.03 * np.sin(6 * d[:, 0]) * np.sin(6 * d[:, 1] + 1) * np.sin(6 * d[:, 2] + 2)
+    return d * r[:, None], np.asarray(m.faces)
+
+
+@pytest.fixture(scope="module")
+def case():
+    vg, fg = _bumpy_sphere()
+    rig = CameraRig.fit(vg)
+    normals, masks = render_targets(vg, fg, rig, RES)
+    coarse = trimesh.creation.icosphere(2)
+    vc = (np.asarray(coarse.vertices) * 0.33).astype(np.float32)  # float32: the job's coarse.ply precision
+    return {"rig": rig, "targets": RefineTargets(normals, masks), "coarse": (vc, np.asarray(coarse.faces))}
+
+
+def _fixed_faces(v, f, fixed) -> set:
+    """The faces whose corners are all fixed, as sets of corner positions (independent of indexing)."""
+    v = np.asarray(v)
+    return {frozenset(map(tuple, v[face])) for face in np.asarray(f) if fixed[face].all()}
+
+
+# -- stage 3 with a region -----------------------------------------------------------------
+def test_outside_vertices_stay_exactly_and_the_inside_moves(case):
+    vc, fc = case["coarse"]
+    w = box_weights(vc, (-1, -1, 0.05, 1, 1, 1))  # the top cap
+    p = RefineParams.from_params(dict(iters=40, coarse_resolution=RES, edge_len_lims=(0.02, 0.15), log_every=20))
+    v, f, log = refine_mesh(vc, fc, case["targets"], case["rig"], p, region=w)
+    d_out, _ = cKDTree(v).query(vc[w == 0])
+    assert d_out.max() == 0.0  # every fixed vertex is still there, bit for bit
+    d_in, _ = cKDTree(v).query(vc[w > 0])
+    assert d_in.max() > 1e-3  # the region did move
+    assert log[-1]["region"]["fixed"] == int((w == 0).sum())
+    # the faces between fixed vertices are the input's
+    assert _fixed_faces(vc, fc, w == 0) <= _fixed_faces(v, f, np.isin(np.arange(len(v)), _positions(v, vc[w == 0])))
+    assert len(f) != len(fc)  # and the region was remeshed
+    free = refine_mesh(vc, fc, case["targets"], case["rig"], p)[0]
+    assert cKDTree(free).query(vc[w == 0])[0].max() > 1e-3  # without the region the same vertices move
+
+
+def _positions(v, points) -> np.ndarray:
+    d, i = cKDTree(v).query(points)
+    return i[d == 0]
+
+
+def test_bad_region_weights_are_clear_errors(case):
+    vc, fc = case["coarse"]
+    p = RefineParams(iters=1, coarse_resolution=RES)
+    for bad, what in [
+        (np.ones(len(vc) - 1), "vertices"),
+        (np.full(len(vc), 1.5), "outside"),
+        (np.zeros(len(vc)), "empty"),
+        (np.full(len(vc), np.nan), "NaN"),
+    ]:
+        with pytest.raises(InputError, match=what):
+            refine_mesh(vc, fc, case["targets"], case["rig"], p, region=bad)
+
+
+def test_step_scale_fades_in_from_the_border():
+    d = torch.tensor([0.0, 0.025, 0.05, 0.2])
+    s = step_scale(torch.tensor([1.0, 1.0, 1.0, 0.0]), d, 0.05)
+    assert s.tolist() == [0.0, 0.5, 1.0, 0.0]  # smoothstep, and 0 where the weight is 0 whatever the distance
+    assert falloff(torch.tensor([0.0, 0.01]), 0.0).tolist() == [0.0, 1.0]
+
+
+# -- the remesher with a movable mask --------------------------------------------------------
+@pytest.mark.parametrize("length", [0.01, 0.5])  # splits everywhere; collapses everywhere
+def test_remesh_leaves_the_fixed_faces_unchanged(length):
+    m = trimesh.creation.icosphere(3)
+    v = torch.as_tensor(m.vertices * 0.4, dtype=torch.float32)
+    f = torch.as_tensor(m.faces, dtype=torch.int64)
+    inside = v[:, 2] > 0.1
+    rows = inside.to(torch.float32)[:, None]  # the region as a carried attribute
+    v2, f2, _, rows2, stats = remesh(v, f, length, attributes=rows, movable=inside)
+    assert stats.split + stats.collapsed > 0
+    fixed_in, fixed_out = ~inside.numpy(), (rows2[:, 0] <= 0).numpy()
+    before = _fixed_faces(v.numpy(), f.numpy(), fixed_in)
+    assert before == _fixed_faces(v2.numpy(), f2.numpy(), fixed_out)  # the same faces, same positions
+    assert cKDTree(v2.numpy()).query(v.numpy()[fixed_in])[0].max() == 0.0
+    free = remesh(v, f, length)[:2]  # the same pass without the mask changes them
+    assert before != _fixed_faces(
+        free[0].numpy(), free[1].numpy(), cKDTree(v.numpy()[fixed_in]).query(free[0].numpy())[0] == 0
+    )
+
+
+# -- the region file -------------------------------------------------------------------------
+def test_region_file_round_trip_and_checks(tmp_path):
+    w = np.linspace(0, 1, 7).astype(np.float32)
+    write_job_region(tmp_path / REGION_FILE, w)
+    assert np.array_equal(read_job_region(tmp_path / REGION_FILE, 7), w)
+    assert read_job_region(tmp_path / "none.npy", 7) is None
+    ply = tmp_path / "w.ply"
+    ply.write_bytes(encode_ply(np.random.rand(7, 3), np.array([[0, 1, 2]]), {"region": w}))
+    assert np.array_equal(load_weights(ply, 7), w)
+    with pytest.raises(InputError, match="has 7 weights"):
+        load_weights(tmp_path / REGION_FILE, 8)
+    (tmp_path / "plain.ply").write_bytes(encode_ply(np.random.rand(3, 3), np.array([[0, 1, 2]])))
+    with pytest.raises(InputError, match="no vertex property 'region'"):
+        load_weights(tmp_path / "plain.ply", 3)
+    with pytest.raises(InputError, match="outside"):
+        check_weights([-0.1, 1], 2)
+    with pytest.raises(InputError, match="empty"):
+        check_weights([0, 0], 2)
+    assert parse_box("box:-1,-1,0,1,1,1") == (-1, -1, 0, 1, 1, 1)
+    with pytest.raises(InputError, match="box:X0"):
+        parse_box("box:1,1,1,0,0,0")
+
+
+def test_weights_follow_the_vertices_through_cleaning():
+    from meshrefine_core.mesh.clean import clean_arrays
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [5, 5, 5], [1, 1, 0]], float)  # 3 = copy of 1, 4 unused
+    f = np.array([[0, 1, 2], [3, 5, 2]])
+    w = np.array([0, 0.25, 0, 1, 1, 0], np.float32)
+    c = clean_arrays(v, f)
+    out = carry_weights(v, f, w, c.vertices)
+    assert len(out) == len(c.vertices) == 4
+    assert out[np.flatnonzero((c.vertices == [1, 0, 0]).all(1))[0]] == 1.0  # merged copies: the larger weight
+
+
+def test_region_travels_in_the_job_and_changes_the_hashes(tmp_path, case):
+    from meshrefine_core.job.runner import STAGES, stage_hash
+    from meshrefine_core.stages.prepare import prepare_job
+
+    vc, fc = case["coarse"]
+    src = tmp_path / "coarse.ply"  # a coarse PLY bringing its own 'region' property
+    w = box_weights(vc, (-1, -1, 0.05, 1, 1, 1))
+    src.write_bytes(encode_ply(vc, fc, {"region": w}))
+    job, _ = prepare_job(tmp_path / "job", src)
+    got = np.load(job.path(REGION_FILE))
+    coarse = trimesh.load(job.path("coarse.ply"), process=False)
+    assert len(got) == len(coarse.vertices) and got.sum() == w.sum()
+    hashes = {n: stage_hash(job, STAGES[n]) for n in ("render", "masks", "refine")}
+    write_job_region(job.path(REGION_FILE), np.clip(got + 0.5, 0, 1))
+    now = {n: stage_hash(job, STAGES[n]) for n in hashes}
+    assert now["render"] == hashes["render"]  # the coarse renders do not read it
+    assert now["masks"] != hashes["masks"] and now["refine"] != hashes["refine"]
+    np.save(tmp_path / "w.npy", np.zeros(len(vc)))
+    with pytest.raises(InputError, match="empty"):
+        prepare_job(tmp_path / "job", src, region=tmp_path / "w.npy")
+    prepare_job(tmp_path / "job", trimesh.Trimesh(vc, fc, process=False))  # no region: the old one goes
+    assert not job.path(REGION_FILE).exists()
+
+
+# -- stages 1-2: the composited targets ---------------------------------------------------------
+def test_composite_takes_generated_inside_and_coarse_outside():
+    gen_n = torch.tensor([0.0, 0.0, 1.0]).expand(6, 4, 4, 3)
+    coarse_n = torch.tensor([1.0, 0.0, 0.0]).expand(6, 4, 4, 3)
+    ones = torch.ones(6, 4, 4)
+    w = torch.zeros(6, 4, 4)
+    w[:, :, 2:] = 1.0
+    w[:, :, 1] = 0.5
+    n, m = composite(gen_n, ones, coarse_n, torch.zeros(6, 4, 4), w)
+    assert torch.equal(n[:, :, 2:], gen_n[:, :, 2:]) and torch.equal(m[:, :, 0], torch.zeros(6, 4))
+    n, m = composite(gen_n, ones, coarse_n, ones, w)
+    assert torch.equal(n[:, :, 0], coarse_n[:, :, 0]) and torch.allclose(
+        n[0, 0, 1], torch.tensor([0.7071, 0, 0.7071]), atol=1e-4
+    )
+
+
+def test_masks_stage_writes_the_region_targets(tmp_path, case):
+    from meshrefine_core.job.images import read_normal_png, write_mask_png, write_normal_png
+    from meshrefine_core.job.runner import StageContext
+    from meshrefine_core.stages.masks import MaskParams, composite_region
+    from meshrefine_core.stages.prepare import prepare_job
+
+    vc, fc = case["coarse"]
+    job, _ = prepare_job(tmp_path / "job", trimesh.Trimesh(vc, fc, process=False))
+    rig = CameraRig.load(job.path("cameras.json"))
+    coarse = trimesh.load(job.path("coarse.ply"), process=False)
+    n, m = render_targets(coarse.vertices, coarse.faces, rig, RES)
+    for d in ("render", "multiview"):
+        job.path(d).mkdir()
+    for i in range(6):  # "generated" normals: all facing +x; the coarse renders: the mesh's own
+        write_normal_png(job.path(f"render/normal_{i:02d}.png"), n[i].numpy(), m[i].numpy())
+        write_mask_png(job.path(f"render/mask_{i:02d}.png"), m[i].numpy())
+        write_normal_png(job.path(f"multiview/normal_{i:02d}.png"), np.broadcast_to([1.0, 0, 0], (RES, RES, 3)))
+        write_mask_png(job.path(f"multiview/mask_{i:02d}.png"), m[i].numpy())
+    ctx = StageContext(job=job, stage="masks", params={}, globals=job.params)
+    assert composite_region(ctx, MaskParams()) == {"region": None}
+    w = box_weights(coarse.vertices, (-1, -1, 0.1, 1, 1, 1))
+    write_job_region(job.path(REGION_FILE), w)
+    info = composite_region(ctx, MaskParams())["region"]
+    assert info["vertices"] == int(w.sum())
+    blend = region_images(coarse.vertices, coarse.faces, w, rig, RES, 0.05)
+    tn, _ = read_normal_png(job.path("multiview/target_normal_00.png"))
+    on = (m[0] > 0.99).numpy()
+    top, bottom = on & (blend[0] > 0.99).numpy(), on & (blend[0] < 0.01).numpy()
+    assert top.any() and bottom.any()
+    assert np.allclose(tn[top], [1, 0, 0], atol=0.02)  # generated where the region is seen
+    assert np.allclose(tn[bottom], n[0].numpy()[bottom], atol=0.02)  # the coarse render elsewhere
+    job.path(REGION_FILE).unlink()
+    composite_region(ctx, MaskParams())
+    assert not job.path("multiview/target_normal_00.png").exists()
