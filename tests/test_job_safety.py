@@ -320,6 +320,28 @@ def test_hash_sees_globals_version_params_and_upstream(job, name):
     assert ("prompt" in stage.param_keys) == (name == "single")  # the prompt reaches the pipeline through single
 
 
+@pytest.mark.parametrize("name", ["single", "multiview", "masks"])
+def test_hash_ignores_the_model_memory_budget(job, name):
+    """models.keep_gb (how many GB of models stay loaded) changes no result, so no stage's hash."""
+    stage = STAGES[name]
+    job.update_params({"models": {"dir": "/models"}})
+    h = stage_hash(job, stage)
+    job.update_params({"models": {"keep_gb": 0.5}})
+    assert job.params["models"] == {"dir": "/models", "keep_gb": 0.5}
+    assert stage_hash(job, stage) == h
+    job.update_params({"models": {"dir": "/elsewhere"}})
+    assert stage_hash(job, stage) != h
+
+
+def test_changed_keep_gb_does_not_rerun_a_stage(job, monkeypatch):
+    monkeypatch.setattr(STAGES["toy_prompt"], "param_keys", ["prompt", "models"])
+    assert run_stages(job, ["toy_prompt"]) == {"toy_prompt": "ran"}
+    apply_overrides(job, {"models": {"keep_gb": 2}})
+    assert run_stages(job, ["toy_prompt"]) == {"toy_prompt": "skipped"}
+    apply_overrides(job, {"models": {"dtype": "float16"}})
+    assert run_stages(job, ["toy_prompt"]) == {"toy_prompt": "ran"}
+
+
 def test_changed_prompt_reruns_the_stage_and_what_follows(job):
     assert run_stages(job, ["toy_prompt", "toy_after"]) == {"toy_prompt": "ran", "toy_after": "ran"}
     assert run_stages(job, ["toy_prompt", "toy_after"]) == {"toy_prompt": "skipped", "toy_after": "skipped"}

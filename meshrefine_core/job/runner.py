@@ -26,7 +26,7 @@ from typing import Any, Callable, Optional
 from .cameras import N_VIEWS
 from .errors import Cancelled, InputError, JobDirError, MeshRefineError, NotAvailableYet
 from .folder import JobDir, deep_merge, file_hash, view_file, write_error
-from .params import JobGlobals, Params, field_names
+from .params import JobGlobals, ModelCacheParams, Params, field_names
 from .progress import CancelToken, ProgressCallback, ProgressEvent, no_progress
 
 
@@ -238,12 +238,21 @@ def stage_hash(job: JobDir, stage: Stage) -> str:
         "stage": stage.name,
         "version": stage.version,
         "params": g.get(stage.name, {}),
-        "globals": {k: g.get(k) for k in stage.param_keys},
+        "globals": {k: _hashed_global(k, g.get(k)) for k in stage.param_keys},
         "inputs": {p: file_hash(job.path(p)) for p in stage.inputs + stage.optional_inputs},
         "upstream": {d: job.data.get("stages", {}).get(d, {}).get("hash") for d in stage.depends},
     }
     blob = json.dumps(record, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
+
+
+def _hashed_global(key: str, value: Any) -> Any:
+    """A top-level parameter as hashed: the ``models`` block without the resident cache's keys
+    (``keep_gb``: job/params.py ``ModelCacheParams``), a memory budget that changes no result; a block
+    left empty is hashed as an absent one."""
+    if key != "models" or not isinstance(value, dict):
+        return value
+    return {k: v for k, v in value.items() if k not in field_names(ModelCacheParams)} or None
 
 
 def is_up_to_date(job: JobDir, stage: Stage) -> bool:
