@@ -39,6 +39,7 @@ progress = module("job.progress")
 runner = module("job.runner")
 mesh_clean = module("mesh.clean")
 ply = module("mesh.ply")
+mesh_region = module("mesh.region")
 png = module("job.png")
 
 MeshRefineError = errors.MeshRefineError

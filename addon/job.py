@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._core import InputError, cameras, folder, mesh_clean, normalisation, ply  # noqa: F401  (InputError: datagen catches job.InputError)
+from ._core import InputError, cameras, folder, mesh_clean, mesh_region, normalisation, ply  # noqa: F401  (InputError: datagen catches job.InputError)
 
 #: The refusals worded for a Blender selection.
 HINTS = mesh_clean.Hints(
@@ -74,9 +74,17 @@ def prepare_job_from_arrays(
     params: dict,
     start_azimuth_deg: float = 0.0,
     source: dict | None = None,
+    region: np.ndarray | None = None,
 ) -> tuple["folder.JobDir", CleanReport]:
-    """Create or update the job at ``root`` from world-space arrays (the inputs are not modified)."""
+    """Create or update the job at ``root`` from world-space arrays (the inputs are not modified).
+    ``region`` (V,) weights of ``vertices`` follow them through the cleaning into ``region.npy``
+    (``mesh.region``); without one, an old region is removed."""
     v, f, rep = clean_arrays(vertices, faces)
+    weights = None
+    if region is not None:
+        weights = mesh_region.check_weights(
+            mesh_region.carry_weights(vertices, faces, region, v), len(v), "the region (vertex group or selection)"
+        )
     norm = normalisation_of(v)
     params = dict(params)
     params["start_azimuth_deg"] = float(start_azimuth_deg)
@@ -84,6 +92,10 @@ def prepare_job_from_arrays(
     coarse = apply_normalisation(v, norm)
     # Stage hashes are content hashes: rewriting identical bytes keeps every stage up to date.
     ply.write_ply(job.path("coarse.ply"), coarse, f)
+    if weights is not None:
+        mesh_region.write_job_region(job.path(mesh_region.REGION_FILE), weights)
+    else:
+        job.path(mesh_region.REGION_FILE).unlink(missing_ok=True)
     cameras.CameraRig.fit(coarse, start_azimuth=math.radians(start_azimuth_deg)).save(job.path("cameras.json"))
     with job.edit() as d:
         d.update(

@@ -109,6 +109,13 @@ class VIEW3D_PT_meshrefine_controls(_Base, bpy.types.Panel):
         col.prop(s, "single_preset", expand=True)
         col.prop(s, "multiview_control", slider=True)
         col.prop(s, "iterations")
+        col.prop(s, "region_mode")
+        if s.region_mode == "GROUP":
+            obj = context.active_object
+            if obj is not None and obj.type == "MESH":
+                col.prop_search(s, "region_group", obj, "vertex_groups", text="Group")
+            else:
+                col.prop(s, "region_group", text="Group")
         col.prop(s, "texture")
         col.prop(s, "hide_coarse")
         col.prop(s, "job_dir")

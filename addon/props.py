@@ -27,6 +27,13 @@ PREVIEW_ITEMS = [
 ]
 
 
+REGION_ITEMS = [
+    ("NONE", "Whole", "Refine the whole coarse shape"),
+    ("GROUP", "Vertex group", "Refine only the vertex group chosen below (its weights blend the steps)"),
+    ("SELECTION", "Use selection", "Refine only the faces selected in Edit Mode"),
+]
+
+
 class MeshRefineSettings(bpy.types.PropertyGroup):
     prompt: StringProperty(name="Prompt", description="What the refined object is, e.g. 'a cute mouse'", default="")
     negative_prompt: StringProperty(name="Negative", description="What to avoid in the generated images", default="")
@@ -110,6 +117,18 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
     # No update= callback: the UI redraws on a property change anyway, and an EnumProperty with one makes
     # Blender 4.2 crash at exit after the extension is uninstalled (docs/addon.md, Blender versions).
     preview: EnumProperty(name="Show", items=PREVIEW_ITEMS, default="single")
+    # localized refinement (docs/refine.md "Localized refinement"): read when a run starts (selection.py)
+    region_mode: EnumProperty(
+        name="Region",
+        description="Which part of the coarse objects may change; the rest keeps its geometry exactly",
+        items=REGION_ITEMS,
+        default="NONE",
+    )
+    region_group: StringProperty(
+        name="Vertex group",
+        description="The vertex group (weights 0-1) of the coarse objects to refine; the rest stays as it is",
+        default="",
+    )
     decimate_faces: IntProperty(
         name="Decimate to", default=50_000, min=100, description="Target triangle count of 'Decimate a copy'"
     )

@@ -41,6 +41,7 @@ class CoarseInput:
     base_name: str  # the result is called "<base_name>_refined"
     collection: str  # name of the collection the result goes into ("" = scene collection)
     skipped: list[str] = field(default_factory=list)  # non-geometry objects in the selection
+    region: np.ndarray | None = None  # (V,) weights in [0, 1] of the part to refine (None: all)
 
 
 def selected_objects(context) -> list:
@@ -50,8 +51,12 @@ def selected_objects(context) -> list:
     return sorted(objs, key=lambda o: o.name)
 
 
-def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES) -> CoarseInput:
-    """Join the evaluated meshes of ``objects`` (default: the selection) in world space."""
+def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES, region=None) -> CoarseInput:
+    """Join the evaluated meshes of ``objects`` (default: the selection) in world space.
+
+    ``region`` = (mode, vertex group) (default: the scene settings' ``region_mode``, ``region_group``):
+    ``GROUP`` takes each object's weights of that vertex group (0 where it has none), ``SELECTION``
+    the vertices of the faces selected in Edit Mode; :attr:`CoarseInput.region` gets them."""
     objs = selected_objects(context) if objects is None else list(objects)
     if not objs:
         raise InputError("nothing is selected", "select one or more mesh objects (the coarse shape) in the 3D viewport")
@@ -64,8 +69,13 @@ def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES) -> Coarse
         )
     for o in geo:
         _check_scale(o)
+    mode, group = region if region is not None else _region_settings(context)
+    if mode == "SELECTION":
+        for o in geo:
+            if o.mode == "EDIT":
+                o.update_from_editmode()  # the edit mesh's selection into the object's data
     depsgraph = context.evaluated_depsgraph_get()
-    verts, faces, used, offset = [], [], [], 0
+    verts, faces, used, offset, weights = [], [], [], 0, []
     total = 0
     for o in geo:
         v, f = evaluated_triangles(o, depsgraph)
@@ -78,6 +88,8 @@ def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES) -> Coarse
         faces.append(f + offset)
         offset += len(v)
         used.append(o.name)
+        if mode != "NONE":
+            weights.append(region_weights(o, depsgraph, mode, group))
     if not used:
         names = ", ".join(o.name for o in geo)
         raise InputError(
@@ -88,7 +100,58 @@ def collect(context, objects=None, max_faces: int = DEFAULT_MAX_FACES) -> Coarse
     base = active if active is not None and active.name in used else bpy.data.objects[used[0]]
     coll = base.users_collection[0] if base.users_collection else None
     collection = "" if coll is None or coll == context.scene.collection else coll.name
-    return CoarseInput(np.concatenate(verts), np.concatenate(faces), used, base.name, collection, skipped)
+    w = None
+    if mode != "NONE":
+        w = np.concatenate(weights)
+        if not (w > 0).any():
+            what = f"the vertex group '{group}'" if mode == "GROUP" else "the selected faces"
+            raise InputError(
+                f"the region is empty: {what} of the selected objects mark no vertex",
+                "assign vertices to the group (weight above 0)"
+                if mode == "GROUP"
+                else "select faces in Edit Mode, or set Region to Whole",
+            )
+    return CoarseInput(np.concatenate(verts), np.concatenate(faces), used, base.name, collection, skipped, w)
+
+
+def _region_settings(context) -> tuple[str, str]:
+    s = getattr(context.scene, "meshrefine", None)
+    return (getattr(s, "region_mode", "NONE"), getattr(s, "region_group", "")) if s is not None else ("NONE", "")
+
+
+def region_weights(obj, depsgraph, mode: str, group: str) -> np.ndarray:
+    """(V,) region weights of ``obj``'s evaluated mesh, in :func:`evaluated_triangles`' vertex order:
+    its weights in the vertex group ``group`` (``GROUP``; 0 where unassigned or absent), or 1 on the
+    corners of its selected faces (``SELECTION``)."""
+    ob_eval = obj.evaluated_get(depsgraph)
+    try:
+        mesh = ob_eval.to_mesh(preserve_all_data_layers=True, depsgraph=depsgraph)
+    except RuntimeError:
+        return np.zeros(0, np.float32)
+    try:
+        if mesh is None:
+            return np.zeros(0, np.float32)
+        w = np.zeros(len(mesh.vertices), np.float32)
+        if mode == "GROUP":
+            vg = obj.vertex_groups.get(group) if group else None
+            if vg is not None:
+                for i, v in enumerate(mesh.vertices):
+                    for g in v.groups:
+                        if g.group == vg.index:
+                            w[i] = g.weight
+        else:
+            mesh.calc_loop_triangles()
+            m = len(mesh.loop_triangles)
+            tri = np.empty(m * 3, np.int32)
+            mesh.loop_triangles.foreach_get("vertices", tri)
+            poly = np.empty(m, np.int32)
+            mesh.loop_triangles.foreach_get("polygon_index", poly)
+            sel = np.zeros(len(mesh.polygons), bool)
+            mesh.polygons.foreach_get("select", sel)
+            w[tri.reshape(-1, 3)[sel[poly]].reshape(-1)] = 1.0
+        return np.clip(w, 0.0, 1.0)
+    finally:
+        ob_eval.to_mesh_clear()
 
 
 def reference_triangles(context, obj, coarse_objects=()) -> tuple[np.ndarray, np.ndarray]:

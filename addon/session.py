@@ -137,6 +137,7 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
         job_params(settings, prefs),
         azimuth,
         source={"blender": {"objects": coarse.objects, "file": bpy.data.filepath}},
+        region=coarse.region,
     )
     spec = JobSpec(
         stages=names,

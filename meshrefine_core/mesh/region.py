@@ -75,20 +75,29 @@ def load_weights(path: str | Path, vertices: int) -> np.ndarray:
     return check_weights(w, vertices, f"the region {p.name}")
 
 
-def carry_weights(source_vertices, source_faces, weights, vertices, tolerance: float = 1e-6) -> np.ndarray:
-    """The weights of ``source_vertices`` on ``vertices``, a cleaned copy of the mesh (mesh/clean.py
-    keeps positions, drops unused vertices, merges coincident ones): each cleaned vertex takes the
-    largest weight of the face-referenced source vertices within ``tolerance`` × the diagonal of it."""
-    from scipy.spatial import cKDTree
+def carry_weights(source_vertices, source_faces, weights, vertices) -> np.ndarray:
+    """The weights of ``source_vertices`` on ``vertices``, the copy mesh/clean.py ``clean_arrays``
+    made of the mesh (it keeps positions, drops unused vertices and merges those on one grid cell of
+    ``merge_groups``): each cleaned vertex takes the largest weight of the face-referenced source
+    vertices on its cell. numpy only (the add-on's job preparation uses it too)."""
+    from .clean import MERGE_TOLERANCE, diagonal, unique_rows
 
     src = np.asarray(source_vertices, dtype=np.float64)
-    dst = np.asarray(vertices, dtype=np.float64)
     used = np.unique(np.asarray(source_faces, dtype=np.int64).reshape(-1))
-    diag = float(np.linalg.norm(src.max(0) - src.min(0))) if len(src) else 1.0
-    d, idx = cKDTree(dst).query(src[used], workers=1)
-    near = d <= max(tolerance * diag, 1e-12)
-    out = np.zeros(len(dst), np.float64)
-    np.maximum.at(out, idx[near], np.asarray(weights, np.float64)[used][near])
+    vu, wu = src[used], np.asarray(weights, np.float64).reshape(-1)[used]
+    diag = diagonal(vu)
+    step = MERGE_TOLERANCE * diag if diag > 0 else 1.0
+    lo = vu.min(axis=0)
+    cells = np.floor((np.concatenate([vu, np.asarray(vertices, np.float64)]) - lo) / step + 0.5).astype(np.int64)
+    first, group = unique_rows(cells)
+    best = np.full(len(first), -1.0)
+    np.maximum.at(best, group[: len(vu)], wu)
+    out = best[group[len(vu) :]]
+    if (out < 0).any():
+        raise InputError(
+            f"{int((out < 0).sum())} vertices of the cleaned mesh are not in the mesh the region was given for",
+            "give the region for the same mesh (its vertex order), before any decimation",
+        )
     return out.astype(np.float32)
 
 

@@ -288,9 +288,9 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
         "coarse": surface_metrics(v_gt, f_gt, v_c, f_c, samples, within=inside),
         "refined": surface_metrics(v_gt, f_gt, v_r, f_r, samples, within=inside),
         "whole": surface_metrics(v_gt, f_gt, v_w, f_w, samples, within=inside),
-        "outside_max_displacement": float(cKDTree(v_r).query(v_c[w == 0], workers=1)[0].max())
-        if (w == 0).any()
-        else 0.0,
+        # over the fixed vertices stage 3 keeps: its manifold repair (remesh/repair.py) drops the
+        # vertices only duplicate (folded) faces use, in every run, region or not
+        **outside_displacement(v_c, f_c, w, v_r),
         "seconds": round(seconds, 2),
         "whole_seconds": round(whole_seconds, 2),
     }
@@ -300,27 +300,48 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
     return out
 
 
+def outside_displacement(v_c, f_c, w, v_r) -> dict:
+    """The largest distance from a fixed coarse vertex that the manifold repair keeps to the nearest
+    result vertex, and how many fixed vertices the repair removed."""
+    from ...remesh.repair import make_manifold
+
+    kept = np.zeros(len(v_c), bool)
+    kept[make_manifold(v_c, f_c, return_source=True)[3]] = True
+    fixed = (w == 0) & kept
+    d = cKDTree(v_r).query(v_c[fixed], workers=1)[0] if fixed.any() else np.zeros(1)
+    return {"outside_max_displacement": float(d.max()), "outside_removed_by_repair": int(((w == 0) & ~kept).sum())}
+
+
 def band_angles(v_c, f_c, w, width: float, meshes: dict) -> dict:
     """Per mesh, the mean and 95th percentile dihedral angle (degrees) of its edges whose midpoint
     lies within ``width`` of the region's border (the fixed coarse surface, refine/region.py
-    ``border_points``; both sides): a step or crease at the border shows as larger angles."""
+    ``border_points``; both sides): ``all`` of them, and ``moved``, those with an end that is not
+    one of the coarse input's fixed vertices (the edges between those are the user's own, as
+    faceted as the coarse mesh is). A step or crease at the border shows as larger angles."""
     from ...refine.region import border_points
 
     border = border_points(v_c, f_c, w == 0)
     if not len(border):
         return {}
-    tree = cKDTree(border)
+    tree, fixed = cKDTree(border), cKDTree(np.asarray(v_c)[w == 0])
     out = {}
     for name, (v, f) in meshes.items():
         m = trimesh.Trimesh(v, f, process=False)
         e = m.face_adjacency_edges
         mid = 0.5 * (m.vertices[e[:, 0]] + m.vertices[e[:, 1]])
-        ang = np.degrees(m.face_adjacency_angles[tree.query(mid, workers=1)[0] <= max(width, 1e-9)])
-        out[name] = {
-            "edges": int(len(ang)),
-            "mean_deg": round(float(ang.mean()), 2) if len(ang) else None,
-            "p95_deg": round(float(np.percentile(ang, 95)), 2) if len(ang) else None,
-        }
+        zone = tree.query(mid, workers=1)[0] <= max(width, 1e-9)
+        kept = fixed.query(m.vertices, workers=1)[0] == 0  # the coarse input's own fixed vertices
+        moved = ~(kept[e[:, 0]] & kept[e[:, 1]])
+        ang = np.degrees(m.face_adjacency_angles)
+        rec = {}
+        for key, sel in (("all", zone), ("moved", zone & moved)):  # moved: edges with a vertex that moved
+            x = ang[sel]
+            rec[key] = {
+                "edges": int(len(x)),
+                "mean_deg": round(float(x.mean()), 2) if len(x) else None,
+                "p95_deg": round(float(np.percentile(x, 95)), 2) if len(x) else None,
+            }
+        out[name] = rec
     return out
 
 
@@ -424,8 +445,8 @@ def format_row(r: dict) -> str:
         lines.append(
             f"{'':<15} region: {reg['vertices_inside']} of {reg['vertices_inside'] + reg['vertices_fixed']} coarse "
             f"vertices, improvement {reg['improvement_share']} of the whole run's, outside max displacement "
-            f"{reg['outside_max_displacement']:.2e}, band dihedral p95 "
-            + ", ".join(f"{k} {b['p95_deg']}" for k, b in band.items())
+            f"{reg['outside_max_displacement']:.2e} ({reg['outside_removed_by_repair']} removed by the repair), "
+            "band dihedral p95 (edges that moved) " + ", ".join(f"{k} {b['moved']['p95_deg']}" for k, b in band.items())
         )
     return "\n".join(lines)
 
