@@ -115,8 +115,30 @@ def bench_robust(
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    log(format_summary(summarise(rows, iters)))
+    summary = summarise(rows, iters)
+    log(format_summary(summary))
+    log("")
+    log(format_pivot(summary, "xclean_max", "Chamfer / the clean run's (largest over the seeds)", ">6.2f"))
+    log("")
+    log(format_pivot(summary, "dnc_min", "NC − the clean run's (lowest over the seeds)", ">+6.3f"))
     return rows
+
+
+#: the issue's goals for faulty targets (docs/refine.md): Chamfer ≤ 1.25× clean, NC ≥ clean − 0.01,
+#: flipped ≤ 0.5 %, no self-intersections, watertight kept
+GOALS = {"xclean_max": 1.25, "dnc_min": -0.01, "flip_max": 0.5, "self_x_max": 0}
+
+
+def meets_goals(s: dict, clean: dict | None) -> bool:
+    """Whether a faulty-targets summary ``s`` meets :data:`GOALS` (watertight if its clean run was)."""
+    return (
+        s["xclean_max"] is not None
+        and s["xclean_max"] <= GOALS["xclean_max"]
+        and s["dnc_min"] >= GOALS["dnc_min"]
+        and s["flip_max"] <= GOALS["flip_max"]
+        and s["self_x_max"] <= GOALS["self_x_max"]
+        and (s["watertight"] or not (clean or {}).get("watertight", True))
+    )
 
 
 def summarise(rows: Sequence[dict], iters: int) -> list[dict]:
@@ -152,6 +174,10 @@ def summarise(rows: Sequence[dict], iters: int) -> list[dict]:
                 "cpu_s": sum(r["cpu_seconds"] for r in rs) / len(rs),
             }
         )
+    by_cell = {(s["mesh"], s["targets"], s["variant"]): s for s in out}
+    for s in out:
+        clean = by_cell.get((s["mesh"], "clean", s["variant"]))
+        s["goals"] = None if s["targets"] == "clean" else meets_goals(s, clean)
     order = {t: i for i, t in enumerate(TARGETS)}
     return sorted(out, key=lambda s: (s["mesh"], order.get(s["targets"], 99), s["variant"] != "before"))
 
@@ -160,7 +186,7 @@ def format_summary(summary: Sequence[dict]) -> str:
     """The summary as a fixed-width table (one line per mesh, targets and variant)."""
     head = (
         f"{'mesh':<15} {'targets':<9} {'variant':<7} {'seeds':<6} {'chamfer':>7} {'max':>6} {'xclean':>6} "
-        f"{'dNC':>7} {'NC':>6} {'near99':>6} {'flip%':>5} {'sx':>3} {'wt':>2} {'cpu s':>6}"
+        f"{'dNC':>7} {'NC':>6} {'near99':>6} {'flip%':>5} {'sx':>3} {'wt':>2} {'cpu s':>6} goals"
     )
     lines = [head]
     for s in summary:
@@ -168,8 +194,29 @@ def format_summary(summary: Sequence[dict]) -> str:
             f"{s['mesh']:<15} {s['targets']:<9} {s['variant']:<7} {','.join(map(str, s['seeds'])):<6} "
             f"{s['chamfer']:>7.3f} {s['chamfer_max']:>6.3f} {_num(s['xclean_max'], '>6.2f')} "
             f"{_num(s['dnc_min'], '>+7.3f')} {s['nc']:>6.3f} {_num(s['near_p99'], '>6.2f')} {s['flip_max']:>5.2f} "
-            f"{s['self_x_max']:>3} {'y' if s['watertight'] else 'n':>2} {s['cpu_s']:>6.1f}"
+            f"{s['self_x_max']:>3} {'y' if s['watertight'] else 'n':>2} {s['cpu_s']:>6.1f} "
+            f"{'' if s['goals'] is None else ('met' if s['goals'] else 'NOT met')}"
         )
+    return "\n".join(lines)
+
+
+def format_pivot(summary: Sequence[dict], key: str, title: str, fmt: str) -> str:
+    """One figure of the summary as a table: a line per mesh and variant, a column per targets;
+    a faulty cell that misses a goal is starred."""
+    targets = [t for t in TARGETS if any(s["targets"] == t for s in summary)]
+    cells = {(s["mesh"], s["variant"], s["targets"]): s for s in summary}
+    keys = sorted({(s["mesh"], s["variant"]) for s in summary}, key=lambda k: (k[0], k[1] != "before"))
+    lines = [
+        title + ("; * a goal missed" if key != "chamfer" else ""),
+        f"{'mesh':<15} {'variant':<7} " + " ".join(f"{t:>9}" for t in targets),
+    ]
+    for mesh, variant in keys:
+        row = []
+        for t in targets:
+            s = cells.get((mesh, variant, t))
+            mark = "*" if s and s["goals"] is False else " "
+            row.append(f"{_num(s[key], fmt) if s else '-':>8}{mark}")
+        lines.append(f"{mesh:<15} {variant:<7} " + " ".join(row))
     return "\n".join(lines)
 
 
