@@ -110,3 +110,44 @@ def test_cli_records_the_kinds_and_seed(meshes, tmp_path):
         "seed": 5,
         "faults": [],
     }
+
+
+def test_bench_robust_grid_runs_resumes_and_judges_the_goals(meshes, tmp_path):
+    """The grid (``meshrefine bench robust``): every cell once (clean and a fault, before and after, in
+    two worker processes), rows tagged with their cell, a rerun with the same JSON runs nothing, and
+    the summary compares each faulty cell with its own variant's clean run of the same seed."""
+    from meshrefine_core.cli.bench.robust import bench_robust, format_pivot, summarise
+
+    out, lines = tmp_path / "robust.json", []
+    good = [meshes["good"]]
+    rows = bench_robust(
+        good, targets=("clean", "mask-drop"), seeds=(3,), iters=3, json_path=out, jobs=2, log=lines.append
+    )
+    assert lines[0].startswith("4 cells to run")
+    cells = sorted((r["targets"], r["variant"], r["seed"]) for r in rows)
+    assert cells == [
+        ("clean", "after", 3),
+        ("clean", "before", 3),
+        ("mask-drop", "after", 3),
+        ("mask-drop", "before", 3),
+    ]
+    assert all(not r["error"] for r in rows) and len(json.loads(out.read_text())) == 4
+    before = next(r for r in rows if r["variant"] == "before")
+    assert before["params"]["consistency"] is False and before["params"]["seed"] == 3
+    again = []
+    assert (
+        len(bench_robust(good, targets=("clean", "mask-drop"), seeds=(3,), iters=3, json_path=out, log=again.append))
+        == 4
+    )
+    assert again[0].startswith("0 cells to run")
+    summary = summarise(rows, 3)
+    by = {(s["targets"], s["variant"]): s for s in summary}
+    for variant in ("before", "after"):
+        clean = next(r for r in rows if r["variant"] == variant and r["targets"] == "clean")
+        faulty = next(r for r in rows if r["variant"] == variant and r["targets"] == "mask-drop")
+        ratio = faulty["refined"]["chamfer"] / clean["refined"]["chamfer"]
+        assert by[("mask-drop", variant)]["xclean_max"] == pytest.approx(ratio)
+        assert by[("clean", variant)]["goals"] is None and isinstance(by[("mask-drop", variant)]["goals"], bool)
+    assert "mask-drop" in format_pivot(summary, "xclean_max", "x", ">6.2f")
+    with pytest.raises(InputError, match="unknown variant"):
+        bench_robust(good, variants=("sideways",), json_path=out, log=lines.append)

@@ -38,7 +38,7 @@ def cell_key(row: dict) -> tuple:
     return (row["mesh"], row["targets"], int(row["seed"]), row["variant"], int(row["iters"]))
 
 
-def run_cell(path: str, targets: str, seed: int, variant: str, iters: int, extra: dict) -> dict:
+def run_cell(path: str, targets: str, seed: int, variant: str, iters: int, extra: dict, samples: int) -> dict:
     """One grid cell (runs in a worker process): the benchmark row, tagged with its cell."""
     import torch
 
@@ -49,7 +49,15 @@ def run_cell(path: str, targets: str, seed: int, variant: str, iters: int, extra
     fields = {**VARIANTS[variant], **extra, "seed": int(seed)}
     perturb = None if targets == "clean" else targets
     try:
-        row = bench_one(path, iters, "decimate", RefineParams.from_params(fields), perturb=perturb, perturb_seed=seed)
+        row = bench_one(
+            path,
+            iters,
+            "decimate",
+            RefineParams.from_params(fields),
+            perturb=perturb,
+            perturb_seed=seed,
+            samples=samples,
+        )
     except Exception as e:  # noqa: BLE001 - a failed cell is a row with its error, the grid goes on
         row = failed_row(path, e, iters, "decimate", perturb, "cpu", seed)
     return {**row, "targets": targets, "seed": int(seed), "variant": variant}
@@ -65,6 +73,7 @@ def bench_robust(
     jobs: int = 2,
     extra: dict | None = None,
     log: Callable[[str], None] = print,
+    samples: int = 100_000,
 ) -> list[dict]:
     """Run the grid's missing cells into ``json_path`` and print the summary; returns every row."""
     from ...job.errors import InputError
@@ -84,7 +93,7 @@ def bench_robust(
     done = {cell_key(r) for r in rows if not r.get("error")}
     rows = [r for r in rows if not r.get("error")]
     todo = [
-        (str(p), t, int(s), v, int(iters), dict(extra or {}))
+        (str(p), t, int(s), v, int(iters), dict(extra or {}), int(samples))
         for s in seeds  # seed by seed: an interrupted grid has every mesh and target of its first seeds
         for p in paths
         for t in targets
