@@ -633,3 +633,37 @@ def test_pickled_bin_that_would_run_code_is_a_model_error(hub_folder, tmp_path, 
     assert str(broken / rel) in e.value.message and "plain tensors" in e.value.message
     assert "weights_only" in e.value.hint
     assert not marker.exists()
+
+
+def _count_forward(module):
+    calls = []
+    return calls, module.register_forward_hook(lambda m, i, o: calls.append(1))
+
+
+def test_a_retry_reuses_the_condition_and_the_guidance_references(folder, inputs):
+    """A second call with the same image and renders (another seed) runs neither the CLIP image
+    encoder nor the VAE encoder, and a repeated call gives the first one's result; a new image
+    encodes only the image; a new pipeline keeps nothing of another."""
+    img, normals, masks = inputs
+    pipe = Wonder3DMVPipeline.from_pretrained(folder, controlnet=False)
+    clip_calls, h1 = _count_forward(pipe.image_encoder)
+    vae_calls, h2 = _count_forward(pipe.vae.encoder)
+    kw = dict(coarse_normals=normals, coarse_masks=masks, num_inference_steps=STEPS, control_mode="guidance")
+    try:
+        first = pipe(img, seed=1, **kw)
+        assert len(clip_calls) == 1 and len(vae_calls) == 3  # the condition, the normal and grey references
+        pipe(img, seed=2, **kw)
+        again = pipe(img, seed=1, **kw)
+        assert len(clip_calls) == 1 and len(vae_calls) == 3
+        np.testing.assert_array_equal(again.rgb, first.rgb)
+        other = img.copy()
+        other[200:220, 200:220, :3] = 0.1
+        pipe(other, seed=1, **kw)
+        assert len(clip_calls) == 2 and len(vae_calls) == 4
+        pipe(img, seed=1, **{**kw, "coarse_masks": masks * 0.5})
+        assert len(clip_calls) == 2 and len(vae_calls) == 6  # new renders: the references again
+    finally:
+        h1.remove()
+        h2.remove()
+    fresh = Wonder3DMVPipeline.from_pretrained(folder, controlnet=False)
+    np.testing.assert_array_equal(fresh(img, seed=1, **kw).rgb, first.rgb)

@@ -309,3 +309,63 @@ def test_control_tensor_and_silhouette():
     sil = single.silhouette_mask(d, 128)
     assert abs(sil.mean() - np.pi * 0.3**2) < 0.01
     assert single.silhouette_mask(d, 128, 3).sum() > sil.sum()
+
+
+def count_text_encoder_calls(pipe):
+    """Forward hook on the CLIP text encoder: one entry per pass (a prompt or a negative prompt)."""
+    calls = []
+    h = pipe.text_encoder.register_forward_hook(lambda m, i, o: calls.append(1))
+    return calls, h
+
+
+def test_prompt_embeddings_are_encoded_once_per_text(tiny):
+    """A retry with the same prompts (another seed, other steps) skips the text encoder; a new prompt
+    encodes that prompt only; the kept embeddings are diffusers' own; a reloaded pipeline starts empty."""
+    clear_cache()
+    pipe = sv.load_single_view_pipeline({"dir": str(tiny)}, "cpu")
+    depth = sphere_depth(128)
+    p = single.SingleViewParams(prompt="a cute mouse", negative_prompt="blurry", seed=1, steps=2, resolution=128)
+    calls, h = count_text_encoder_calls(pipe)
+    try:
+        first = sv.generate(pipe, depth, p)
+        assert len(calls) == 2  # the prompt and the negative prompt
+        again = sv.generate(pipe, depth, single.SingleViewParams(**{**p.__dict__, "seed": 2, "steps": 3}))
+        assert len(calls) == 2 and np.abs(first - again).mean() > 1e-3
+        assert np.array_equal(sv.generate(pipe, depth, p), first)
+        assert len(calls) == 2
+        sv.generate(pipe, depth, single.SingleViewParams(**{**p.__dict__, "prompt": "a cat"}))
+        assert len(calls) == 3  # the new prompt; the negative prompt is kept
+        sv.generate(pipe, depth, single.SingleViewParams(**{**p.__dict__, "negative_prompt": "dark"}))
+        assert len(calls) == 4
+    finally:
+        h.remove()
+    with torch.no_grad():
+        pos, neg = pipe.encode_prompt("a cute mouse", "cpu", 1, True, "blurry")
+    assert torch.equal(sv.text_embeddings(pipe, "a cute mouse", "cpu"), pos)
+    assert torch.equal(sv.text_embeddings(pipe, "blurry", "cpu"), neg)
+    with torch.no_grad():
+        _, empty = pipe.encode_prompt("a cute mouse", "cpu", 1, True, None)  # no negative prompt: ""
+    assert torch.equal(sv.text_embeddings(pipe, "", "cpu"), empty)
+    clear_cache()
+    fresh = sv.load_single_view_pipeline({"dir": str(tiny)}, "cpu")
+    assert fresh is not pipe
+    calls, h = count_text_encoder_calls(fresh)
+    try:
+        assert np.array_equal(sv.generate(fresh, depth, p), first)
+        assert len(calls) == 2  # nothing was carried over from the released pipeline
+    finally:
+        h.remove()
+    clear_cache()
+
+
+def test_fast_preset_encodes_no_negative_prompt(tiny):
+    """Guidance 1 (the fast preset's default) runs no classifier-free guidance: one text-encoder pass."""
+    pipe = sv.load_single_view_pipeline({"dir": str(tiny)}, "cpu")
+    assert not sv.uses_cfg(pipe, 1.0) and sv.uses_cfg(pipe, 7.5)
+    calls, h = count_text_encoder_calls(pipe)
+    try:
+        p = single.SingleViewParams(prompt="a red fox", negative_prompt="blurry", steps=2, resolution=128)
+        sv.generate(pipe, sphere_depth(128), single.SingleViewParams(**{**p.__dict__, "guidance_scale": 1.0}))
+        assert len(calls) == 1
+    finally:
+        h.remove()

@@ -14,6 +14,11 @@ latent ``mode · scaling_factor`` concatenated to the noisy latent, the float16 
 with sin/cos, CFG with zero unconditional embeddings and latents in the batch order
 [norm_uc, norm_c, rgb_uc, rgb_c], DDIM with eta 1. The stage around it (job files, parameters) is
 stages/multiview.py.
+
+What a call encodes before its first step depends on its inputs only, not on the seed or the
+steps: the condition image's CLIP embedding and VAE latent, and the coarse renders' control images
+and their VAE latents (the structural guidance's references). They are kept with the pipeline
+(pipelines/memo.py), keyed by a digest of the image or the renders, so a retry skips them.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from ..models.registry import ModelSettings, locate, resolve
 from ..models.wonder3d_camera import camera_class_labels
 from ..models.wonder3d_unet import UNetMV2DConditionModel
 from .control import control_steps
+from .memo import digest, memo_of, module_identity
 from .structural_guidance import StructuralGuidance, StructuralGuidanceParams, encode_images, sdedit_start_index
 
 __all__ = [
@@ -289,6 +295,37 @@ class Wonder3DMVPipeline(DiffusionPipeline):
         latents = encode_images(self.vae, x, device)
         return embeds.to(dtype), latents.to(dtype)
 
+    def _condition(self, pil: Image.Image, device, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_encode_condition`'s result, kept in the ``condition`` memo by the image's digest."""
+        key = (digest(pil), module_identity(self.image_encoder), module_identity(self.vae), str(device), str(dtype))
+        return memo_of(self, "condition", 4).get(key, lambda: self._encode_condition(pil, device, dtype))
+
+    def _control(self, normals, masks, params: StructuralGuidanceParams, size: int, device, dtype, refs: bool):
+        """(control images (V, 3, size, size), their normal and grey VAE latents or None when ``refs`` is
+        False), kept in the ``control`` memo by a digest of the renders and the blur settings."""
+        key = (
+            digest(normals, masks, params.blur_kernel_size, params.blur_sigma, size),
+            module_identity(self.vae) if refs else None,
+            str(device),
+            str(dtype),
+        )
+
+        def compute():
+            images = control_images_from_normals(normals, masks, params.blur_kernel_size, params.blur_sigma)
+            if tuple(images.shape[-2:]) != (size, size):
+                images = torch.nn.functional.interpolate(
+                    images, size=(size, size), mode="bilinear", align_corners=False, antialias=True
+                )
+            images = images.to(device=device, dtype=dtype)
+            if not refs:
+                return images, None, None
+            normal_ref = encode_images(self.vae, images, device).to(dtype)
+            grey = 0.299 * images[:, 0:1] + 0.587 * images[:, 1:2] + 0.114 * images[:, 2:3]
+            colour_ref = encode_images(self.vae, grey.expand(-1, 3, -1, -1), device).to(dtype)
+            return images, normal_ref, colour_ref
+
+        return memo_of(self, "control", 2).get(key, compute)
+
     @staticmethod
     def _cfg_batch(cond: torch.Tensor, cfg: bool) -> torch.Tensor:
         """(1, ...) → (12, ...) [normal 6, colour 6], or (24, ...) [norm_uc, norm_c, rgb_uc, rgb_c] with zero uc."""
@@ -375,7 +412,7 @@ class Wonder3DMVPipeline(DiffusionPipeline):
         cfg = guidance_scale != 1.0
 
         pil = prepare_condition_image(image, image_mask, size)
-        embeds, cond_latents = self._encode_condition(pil, device, dtype)
+        embeds, cond_latents = self._condition(pil, device, dtype)
         embeds = self._cfg_batch(embeds, cfg)
         cond_latents = self._cfg_batch(cond_latents, cfg)
         class_labels = camera_class_labels(dtype, device, cfg=cfg)
@@ -389,17 +426,10 @@ class Wonder3DMVPipeline(DiffusionPipeline):
                     f"coarse_normals must be ({N_VIEWS}, H, W, 3), got {tuple(cn.shape)}",
                     "pass the six coarse normal renders in view order",
                 )
-            control_images = control_images_from_normals(cn, coarse_masks, params.blur_kernel_size, params.blur_sigma)
-            if tuple(control_images.shape[-2:]) != (size, size):
-                control_images = torch.nn.functional.interpolate(
-                    control_images, size=(size, size), mode="bilinear", align_corners=False, antialias=True
-                )
-            control_images = control_images.to(device=device, dtype=dtype)
-        if mode == "guidance" or (params.sdedit_strength is not None and control_images is not None):
-            normal_ref = encode_images(self.vae, control_images, device).to(dtype)
-            grey = 0.299 * control_images[:, 0:1] + 0.587 * control_images[:, 1:2] + 0.114 * control_images[:, 2:3]
-            colour_ref = encode_images(self.vae, grey.expand(-1, 3, -1, -1), device).to(dtype)
-            guide = StructuralGuidance(params, self.scheduler, normal_ref, colour_ref)
+            refs = mode == "guidance" or params.sdedit_strength is not None
+            control_images, normal_ref, colour_ref = self._control(cn, coarse_masks, params, size, device, dtype, refs)
+            if refs:
+                guide = StructuralGuidance(params, self.scheduler, normal_ref, colour_ref)
 
         self.scheduler.set_timesteps(steps, device=device)
         all_timesteps = self.scheduler.timesteps

@@ -14,6 +14,11 @@ preview: the public LCM-LoRA (registry model ``lcm-lora-sd15``) on the same UNet
 ``LCMScheduler`` and guidance 1 (no classifier-free guidance, so one UNet pass per step; the
 LoRA's model card asks for guidance off or 1-2). The LoRA is attached once to the cached pipeline
 (:func:`attach_lcm_lora`) and switched on or off per call, so both presets share one copy of SD 1.5.
+
+The CLIP text encoder's embeddings of the prompt and the negative prompt (two 77-token passes, the
+most of a warm request's time before its first denoising step on a CPU) are kept with the cached
+pipeline (:func:`text_embeddings`, pipelines/memo.py), so a retry with another seed or other
+settings starts denoising at once.
 """
 
 from __future__ import annotations
@@ -29,11 +34,13 @@ from diffusers import ControlNetModel
 from ..job.errors import InputError, ModelError
 from ..models.loading import LoadOptions, cached, load_pretrained, make_generator, place_pipeline, resolve_dtype
 from ..models.registry import LORA_WEIGHTS, ModelSettings, resolve, resolve_all
+from .memo import memo_of, module_identity
 
 SCHEDULERS = ("unipc", "ddim", "pndm", "euler_a", "dpm")
 PRESETS = ("standard", "fast")
 LCM_LORA = "lcm-lora-sd15"  # the registry's name of the LCM-LoRA (models/registry.py)
 LCM_ADAPTER = "lcm"  # its adapter name inside the pipeline
+PROMPT_MEMO = 16  # text embeddings kept per pipeline (each 77 × 768 floats)
 
 
 class ScheduledControlNet(ControlNetModel):
@@ -264,11 +271,31 @@ def _switch_lora(pipe, on: bool) -> None:
         (pipe.enable_lora if on else pipe.disable_lora)()
 
 
+def uses_cfg(pipe, guidance_scale: float) -> bool:
+    """Whether diffusers runs classifier-free guidance (and so needs the negative prompt): its own rule."""
+    return guidance_scale > 1 and getattr(pipe.unet.config, "time_cond_proj_dim", None) is None
+
+
+def text_embeddings(pipe, text: str, device, lora: bool = False) -> torch.Tensor:
+    """(1, 77, D) CLIP embedding of ``text`` as diffusers' ``encode_prompt`` makes it (a missing negative
+    prompt is ``""``, as there), kept in the pipeline's ``prompt`` memo (pipelines/memo.py) by the text,
+    the text encoder (object, dtype, device), the device and whether a LoRA of the text encoder is on."""
+    encoder_lora = lora and bool(getattr(pipe.text_encoder, "peft_config", None))
+    key = (text, module_identity(pipe.text_encoder), str(device), encoder_lora)
+
+    def encode() -> torch.Tensor:
+        with torch.no_grad():
+            return pipe.encode_prompt(text, device, 1, False)[0]
+
+    return memo_of(pipe, "prompt", PROMPT_MEMO).get(key, encode)
+
+
 def generate(pipe, depth: np.ndarray, p: Generation, on_step=None) -> np.ndarray:
     """Run the ControlNet pipeline on control depth (H, W) in [0, 1]; returns (R, R, 3) float32 in [0, 1].
 
     ``on_step(i, n)`` is called after each denoising step (it may raise :class:`Cancelled`). The preset
-    (:class:`Denoising`) chooses steps, CFG scale, scheduler and whether the LCM-LoRA is on."""
+    (:class:`Denoising`) chooses steps, CFG scale, scheduler and whether the LCM-LoRA is on. The prompts'
+    embeddings come from :func:`text_embeddings` (encoded once per pipeline and text)."""
     d = Denoising.of(p)
     _switch_lora(pipe, d.lora)
     pipe.scheduler = _scheduler(d.scheduler, getattr(pipe, "_base_scheduler_config", pipe.scheduler.config))
@@ -283,9 +310,11 @@ def generate(pipe, depth: np.ndarray, p: Generation, on_step=None) -> np.ndarray
     fraction, scale = float(p.control_fraction), float(p.control_scale)
     if fraction <= 0.0:
         fraction, scale = 1.0, 0.0
+    device = pipe._execution_device
+    cfg = uses_cfg(pipe, d.guidance_scale)
     out = pipe(
-        prompt=p.prompt,
-        negative_prompt=p.negative_prompt or None,
+        prompt_embeds=text_embeddings(pipe, p.prompt, device, d.lora),
+        negative_prompt_embeds=text_embeddings(pipe, p.negative_prompt or "", device, d.lora) if cfg else None,
         image=ctrl,
         height=p.resolution,
         width=p.resolution,
