@@ -2,12 +2,12 @@
 
 Subcommands (``meshrefine COMMAND --help`` explains each):
 
-  run          coarse mesh + prompt → refined mesh (all stages) in a job directory
+  run          coarse mesh + prompt (or your picture) → refined mesh (all stages) in a job directory
   render       six-view normals, masks and depth of any mesh (the job's conventions)
   reconstruct  stage 3 only: refine a job's coarse mesh against its normal images
   texture      texture a job's refined mesh from its six RGB views
   demo         the offline main job: needs no model weights
-  bench        benchmarks: ``bench refine``, ``bench render`` and ``bench generate``
+  bench        benchmarks: ``bench refine``, ``bench render``, ``bench generate`` and ``bench imagefit``
   models       the model registry: list, download, path
   eval         CLIP similarity of a job's result to its prompt, and stage timings
   train        render training data and train the multi-view ControlNet
@@ -60,6 +60,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     params = {"prompt": args.prompt, "negative_prompt": args.negative_prompt, "seed": args.seed, "device": args.device}
     if args.models_dir:
         params["models"] = {"dir": str(Path(args.models_dir).resolve())}
+    if args.image:  # the picture instead of stage 1's generation (stages/guide_image.py)
+        params["single"] = {"image": str(Path(args.image).expanduser().resolve())}
     deep_merge(params, parse_overrides(args.set))
     stages = (
         parse_stage_list(args.stages)
@@ -91,7 +93,13 @@ def _get_models(job, stages: list[str], force: bool) -> None:
     from ..job.runner import STAGES, is_up_to_date, ordered
     from ..models.registry import resolve_all
 
-    needed = [m for n in ordered(stages) if force or not is_up_to_date(job, STAGES[n]) for m in STAGES[n].models]
+    pictured = bool((job.params.get("single") or {}).get("image"))  # stage 1 generates nothing
+    needed = [
+        m
+        for n in ordered(stages)
+        if (force or not is_up_to_date(job, STAGES[n])) and not (n == "single" and pictured)
+        for m in STAGES[n].models
+    ]
     if needed:
         resolve_all(list(dict.fromkeys(needed)), job.params.get("models"), log=_say)
 
@@ -157,7 +165,16 @@ def build_parser() -> argparse.ArgumentParser:
         "refine, and texture with --texture. Needs the model weights (see `meshrefine models`).",
     )
     r.add_argument("mesh", help="coarse mesh file (obj, ply, glb, gltf, stl, off)")
-    r.add_argument("--prompt", required=True, help="what the refined object is, e.g. 'a cute mouse'")
+    r.add_argument(
+        "--prompt", default="", help="what the refined object is, e.g. 'a cute mouse' (needed without --image)"
+    )
+    r.add_argument(
+        "--image",
+        default=None,
+        metavar="PICTURE",
+        help="your picture of the object instead of stage 1's generation: RGBA uses its alpha, RGB is cut out; "
+        "fitted onto the start view's silhouette (single.image; docs/multiview.md)",
+    )
     r.add_argument("--negative-prompt", default="", help="what to avoid")
     r.add_argument("--job", default="meshrefine_job", help="job directory (created; reused if it is a job)")
     r.add_argument("--stages", default=None, help="comma-separated stages to run (default: all)")
@@ -321,6 +338,40 @@ def build_parser() -> argparse.ArgumentParser:
         "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
     )
     bg.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_generate"))
+    bs = bsub.add_parser(
+        "resident",
+        parents=[common],
+        help="the resident worker: seconds from a request to its first denoising step, cold vs warm",
+        description="Start `python -m meshrefine_core.worker --serve` and send the same single-view request "
+        "(a new seed each) --requests times; per request the seconds to started, the first UNet/ControlNet call, "
+        "the first step and done (cli/bench/resident.py). Goal: warm requests start denoising within 0.5 s.",
+    )
+    bs.add_argument("--requests", type=int, default=3, help="requests (the first is cold; default 3)")
+    bs.add_argument("--steps", type=int, default=2, help="denoising steps per request (at least 2)")
+    bs.add_argument("--resolution", type=int, default=512)
+    bs.add_argument("--keep-gb", type=float, default=None, help="the worker's --keep-gb (default 8)")
+    bs.add_argument("--mask", default="silhouette", choices=["silhouette", "auto", "sam"], help="single.mask")
+    bs.add_argument("--models-dir", default=None, help="a models folder instead of the full-size random ones")
+    bs.add_argument("--timeout", type=float, default=1800.0, help="seconds per request")
+    bs.add_argument("--json", default=None, help="write results as JSON here")
+    bs.add_argument(
+        "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
+    )
+    bs.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_resident"))
+    bi = bsub.add_parser(
+        "imagefit",
+        parents=[common],
+        help="image-guided stage 1: a rendered picture, shifted, scaled and padded, fitted back onto the silhouette",
+        description="Pixel error of the picture-to-silhouette fit (pipelines/image_fit.py) per method and cut-out "
+        "on the packaged meshes, and the IoU of pictures of other objects (cli/bench/imagefit.py).",
+    )
+    bi.add_argument("meshes", nargs="*", help="meshes (default: the five packaged meshes)")
+    bi.add_argument("--cases", type=int, default=20)
+    bi.add_argument("--rotation", type=float, default=0.0, metavar="DEG", help="random rotation within ±DEG too")
+    bi.add_argument("--methods", default="search,gradient,moments", metavar="M[,M...]")
+    bi.add_argument("--cutouts", default="alpha,threshold", metavar="C[,C...]")
+    bi.add_argument("--json", default=None, help="write the rows as JSON here")
+    bi.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_imagefit"))
 
     w = sub.add_parser(
         "warmup",

@@ -49,6 +49,9 @@ class Stage:
     description: str = ""
     params: str = ""  # "module:Class", a params.Params subclass for params[name] ("": free-form, e.g. toy stages)
     models: list[str] = field(default_factory=list)  # registry names it cannot run without
+    #: keys of params[name] whose value is a file (relative to the job folder, or absolute) whose bytes
+    #: count like an input's when set (single.image: the user's picture)
+    param_files: list[str] = field(default_factory=list)
 
     def load(self) -> Callable[["StageContext"], Any]:
         return self._import(self.func)
@@ -110,6 +113,7 @@ for _s in [
         depends=["render"],
         param_keys=["prompt", "negative_prompt", "seed", "models"],
         params="meshrefine_core.stages.single:SingleViewParams",
+        param_files=["image"],
         models=["sd15", "controlnet-depth"],
         description="one RGB image from the start-view depth and the prompt (SD 1.5 + depth ControlNet)",
     ),
@@ -242,6 +246,10 @@ def stage_hash(job: JobDir, stage: Stage) -> str:
         "inputs": {p: file_hash(job.path(p)) for p in stage.inputs + stage.optional_inputs},
         "upstream": {d: job.data.get("stages", {}).get(d, {}).get("hash") for d in stage.depends},
     }
+    section = g.get(stage.name) if isinstance(g.get(stage.name), dict) else {}
+    files = {k: file_hash(job.path(str(section[k]))) for k in stage.param_files if section.get(k)}
+    if files:  # only when set: a job without them keeps its hashes
+        record["param_files"] = files
     blob = json.dumps(record, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
 

@@ -12,12 +12,16 @@ the LCM-LoRA in ``fast_steps`` steps, pipelines/single_view.py); ``single/mask.p
   IoU < ``min_sam_iou`` (SAM took a part, or the background) the silhouette mask is used and that is reported.
 - ``auto`` (default): ``sam`` when SAM's weights are found, else ``silhouette``, reported in the log
   and in job.json (``stages.single.info.mask_method``).
+
+With ``image`` (``meshrefine run --image PICTURE``) the user's picture replaces the generation: cut
+out, fitted onto the start view's silhouette and written to the same two files (stages/guide_image.py).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -28,10 +32,12 @@ from ..job.images import read_depth_png, write_mask_png, write_rgb_png
 from ..job.params import Params, bounded, choice
 from ..pipelines import masks as seg
 from ..pipelines.control import control_steps
+from ..pipelines.image_fit import FIT_METHODS
 from ..pipelines.single_view import PRESETS, SCHEDULERS, generate, load_single_view_pipeline, resize_plane
 from .masks import MaskParams
 
 MASK_METHODS = ("auto", "sam", "silhouette")
+IMAGE_MASKS = ("auto", "alpha", "sam", "threshold")
 
 
 @dataclass
@@ -58,10 +64,23 @@ class SingleViewParams(Params):
     mask: str = choice("auto", MASK_METHODS)
     mask_dilate_px: int = bounded(2, 0, 64)
     min_sam_iou: float = bounded(0.5, 0, 1)
+    #: the user's picture instead of the generation (a path, relative to the job folder or absolute;
+    #: its bytes are part of the stage's hash); "" generates (stages/guide_image.py)
+    image: str = ""
+    image_mask: str = choice("auto", IMAGE_MASKS)  # how the picture's object is cut out
+    image_fit: str = choice("search", FIT_METHODS)  # the fit's refinement (pipelines/image_fit.py)
+    image_max_rotation_deg: float = bounded(10.0, 0, 45)  # 0: scale and translation only
+    #: a fitted IoU with the start-view silhouette below this is a warning (log and job.json)
+    image_min_iou: float = bounded(0.7, 0, 1)
 
     def validate(self) -> None:
-        if not self.prompt.strip():
-            raise InputError("no prompt for the single view", "give one, e.g. --prompt 'a cute mouse'")
+        if self.image:
+            if Path(self.image).is_absolute() and not Path(self.image).is_file():
+                raise InputError(f"the picture {self.image} does not exist", "check the path given to --image")
+        elif not self.prompt.strip():
+            raise InputError(
+                "no prompt for the single view", "give one, e.g. --prompt 'a cute mouse', or a picture: --image FILE"
+            )
         if self.resolution % 64:
             raise InputError(
                 f"single.resolution = {self.resolution} is not a multiple of 64",
@@ -127,6 +146,10 @@ def run(ctx) -> dict:
             "render/depth_start.png is empty (no foreground)",
             "rerun the render stage; check that the coarse mesh is in front of the start camera",
         )
+    if p.image:
+        from .guide_image import run_image
+
+        return {"params": asdict(p), "device": ctx.device, **run_image(ctx, p)}
     models = ctx.globals.get("models") or {}
     ctx.check_cancel()
     steps = p.fast_steps if p.preset == "fast" else p.steps

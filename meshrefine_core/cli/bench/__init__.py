@@ -1,4 +1,4 @@
-"""``meshrefine bench refine|robust|render``: thin CLI wrappers over the benchmark functions."""
+"""``meshrefine bench refine|robust|render|generate|imagefit``: thin CLI wrappers over the benchmark functions."""
 
 from __future__ import annotations
 
@@ -61,6 +61,47 @@ def cli_bench_render(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0
+
+
+def cli_bench_imagefit(args: argparse.Namespace) -> int:
+    from ...job.errors import EXIT_OK
+    from .imagefit import bench_imagefit
+
+    bench_imagefit(
+        args.meshes or None,
+        cases=args.cases,
+        seed=args.seed,
+        rotation_deg=args.rotation,
+        methods=[m for m in args.methods.split(",") if m],
+        cutouts=[c for c in args.cutouts.split(",") if c],
+        json_path=args.json,
+    )
+    return EXIT_OK
+
+
+def cli_bench_resident(args: argparse.Namespace) -> int:
+    from ...job.cache import DEFAULT_KEEP_GB
+    from ...job.device import resolve_device
+    from ...job.errors import EXIT_OK, InputError
+    from .resident import ResidentSettings, bench_resident
+
+    s = ResidentSettings(
+        requests=args.requests,
+        steps=args.steps,
+        resolution=args.resolution,
+        device=resolve_device(args.device),
+        keep_gb=DEFAULT_KEEP_GB if args.keep_gb is None else args.keep_gb,
+        mask=args.mask,
+        tiny=args.tiny,
+        models_dir=args.models_dir,
+        timeout_s=args.timeout,
+    )
+    try:
+        s.validate()
+    except ValueError as e:
+        raise InputError(str(e), "see `meshrefine bench resident --help`") from e
+    bench_resident(s, json_path=args.json)
+    return EXIT_OK
 
 
 def cli_bench_generate(args: argparse.Namespace) -> int:
