@@ -23,8 +23,10 @@ from meshrefine_core.mesh.region import (
     read_job_region,
     write_job_region,
 )
+from meshrefine_core.mesh.topology import build_topology
 from meshrefine_core.refine import RefineParams, RefineTargets, refine_mesh, render_targets
 from meshrefine_core.refine.region import composite, falloff, region_images, step_scale
+from meshrefine_core.remesh import confine
 from meshrefine_core.remesh.remesh import remesh
 
 RES = 64
@@ -115,6 +117,69 @@ def test_remesh_leaves_the_fixed_faces_unchanged(length):
     assert before != _fixed_faces(
         free[0].numpy(), free[1].numpy(), cKDTree(v.numpy()[fixed_in]).query(free[0].numpy())[0] == 0
     )
+
+
+def test_border_collapses_and_flips_never_touch_the_fixed_faces():
+    """Edges from a fixed vertex collapse onto it and flip (remesh/confine.py); the fixed vertices
+    keep their bits, the faces of three fixed corners are the same set before and after."""
+    m = trimesh.creation.icosphere(3)
+    v = np.asarray(m.vertices * 0.4)
+    f = np.asarray(m.faces)
+    inside = v[:, 2] > 0.1
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    cross = e[inside[e[:, 0]] != inside[e[:, 1]]]
+    fixed_end = np.where(inside[cross[:, 0]], cross[:, 1], cross[:, 0])
+    free_end = np.where(inside[cross[:, 0]], cross[:, 0], cross[:, 1])
+    v = v.copy()
+    v[free_end] = 0.25 * v[free_end] + 0.75 * v[fixed_end]  # short edges and slivers at the border
+    v[inside] += np.random.default_rng(0).normal(0, 0.002, (int(inside.sum()), 3))
+    vt = torch.as_tensor(v, dtype=torch.float32)
+    rows = torch.as_tensor(inside, dtype=torch.float32)[:, None]
+    v2, f2, _, rows2, stats = remesh(vt, torch.as_tensor(f), 0.06, attributes=rows, movable=torch.as_tensor(inside))
+    assert stats.collapsed > 0 and stats.flipped > 0
+    fixed_out = (rows2[:, 0] <= 0).numpy()
+    assert fixed_out.sum() == (~inside).sum()  # no fixed vertex removed, none created
+    assert np.array_equal(np.sort(v2.numpy()[fixed_out], 0), np.sort(vt.numpy()[~inside], 0))  # bit for bit
+    assert _fixed_faces(vt.numpy(), f, ~inside) == _fixed_faces(v2.numpy(), f2.numpy(), fixed_out)
+
+
+def test_a_short_border_edge_collapses_onto_its_fixed_end_unless_that_makes_an_all_fixed_face():
+    m = trimesh.creation.icosphere(3)  # edges 0.055-0.066 long: a pass at 0.06 leaves them alone
+    v = torch.as_tensor(m.vertices * 0.4, dtype=torch.float32)
+    f = torch.as_tensor(m.faces)
+    inside = v[:, 2] > 0.1
+    topo = build_topology(f, len(v))
+    cross = inside[topo.edges[:, 0]] ^ inside[topo.edges[:, 1]]
+    allowed = confine.collapse_allowed(f, topo, inside)
+    assert (cross & allowed).any() and (cross & ~allowed).any()
+    for k, collapses in (
+        (int(torch.nonzero(cross & allowed)[0]), True),
+        (int(torch.nonzero(cross & ~allowed)[0]), False),
+    ):
+        a, b = topo.edges[k].tolist()
+        fx, mv = (b, a) if inside[a] else (a, b)
+        v2 = v.clone()
+        v2[mv] = 0.9 * v[fx] + 0.1 * v[mv]  # the edge is 10 % of its length: it must go if it may
+        out = remesh(v2, f, 0.06, attributes=inside.float()[:, None], movable=inside)
+        fixed_out = (out[3][:, 0] <= 0).numpy()
+        assert bool((out[0] == v2[mv]).all(1).any()) != collapses  # the movable end went onto the fixed one
+        assert np.array_equal(np.sort(out[0].numpy()[fixed_out], 0), np.sort(v2.numpy()[~inside.numpy()], 0))
+        assert _fixed_faces(v2.numpy(), f.numpy(), ~inside.numpy()) == _fixed_faces(
+            out[0].numpy(), out[1].numpy(), fixed_out
+        )
+
+
+def test_flips_at_the_border_keep_every_face_with_a_movable_corner():
+    quad = torch.tensor([[0, 1, 2], [1, 0, 3]])  # edge (0, 1); its opposite corners 2 and 3
+    topo = build_topology(quad, 4)
+    k = int(torch.nonzero((topo.edges == torch.tensor([0, 1])).all(1))[0])
+    for movable, ok in (
+        ([0, 0, 1, 0], False),  # (1, 0, 3) has three fixed corners
+        ([1, 0, 0, 0], False),  # after the flip, (3, 1, 2) would have three fixed corners
+        ([0, 1, 1, 0], True),  # before: (0, 1, 2), (1, 0, 3); after: (2, 0, 3), (3, 1, 2), each with a movable corner
+        ([0, 0, 1, 1], True),
+    ):
+        assert bool(confine.flip_allowed(topo, torch.tensor(movable, dtype=torch.bool))[k]) == ok
 
 
 # -- the region file -------------------------------------------------------------------------

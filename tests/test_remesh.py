@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from meshrefine_core.job.errors import InputError
-from meshrefine_core.mesh.checks import mesh_report, self_intersections
+from meshrefine_core.mesh.checks import candidate_pairs, mesh_report, self_intersections
 from meshrefine_core.remesh import MeshOptimizer, build_topology, face_quality, remesh
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest
@@ -284,6 +284,18 @@ def test_make_manifold_repairs_soups():
     # a clean mesh passes unchanged
     v3, f3, rep3 = make_manifold(sphere.vertices, sphere.faces)
     assert not rep3.changed and np.array_equal(f3, sphere.faces) and np.array_equal(v3, sphere.vertices)
+
+
+@pytest.mark.parametrize("spread", [1.5, 50.0])  # sizes alike (one query); a few large among small (by size)
+def test_candidate_pairs_hold_every_touching_pair(spread):
+    rng = np.random.default_rng(0)
+    c = rng.random((600, 3))
+    rad = 0.01 * np.where(rng.random(600) < 0.03, spread, 1.0) * (0.5 + rng.random(600))
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    i, j = np.nonzero(np.triu(d <= rad[:, None] + rad[None], 1))
+    got = {tuple(p) for p in np.sort(candidate_pairs(c, rad), 1)}
+    assert {(a, b) for a, b in zip(i, j)} <= got
+    assert len(got) < 600 * 599 / 2 / 4  # not all pairs
 
 
 def test_self_intersections_counts_crossing_faces():

@@ -116,11 +116,40 @@ def self_intersections(vertices, faces) -> int:
     return int(len(self_intersecting_pairs(vertices, faces)))
 
 
-def self_intersecting_pairs(vertices, faces, chunk: int = 200_000) -> np.ndarray:
-    """(N, 2) face index pairs of :func:`self_intersections`. Candidates: faces whose centroids
-    are closer than the sum of their circumradii (a KD-tree pair query)."""
+def candidate_pairs(c: np.ndarray, rad: np.ndarray) -> np.ndarray:
+    """(N, 2) index pairs i < j that include every pair of spheres (centres ``c``, radii ``rad``)
+    that touch. Where the largest radius is over 4 times the 90th percentile, the spheres are
+    grouped by size (powers of 2) and each pair of groups is queried with its own reach, so a few large faces (a localized refinement's coarse ones beside
+    its fine ones) do not widen the query of all the others."""
     from scipy.spatial import cKDTree
 
+    top = float(rad.max())
+    if top <= 4.0 * float(np.percentile(rad, 90)):  # sizes alike: one pair query
+        return cKDTree(c).query_pairs(2.0 * top, output_type="ndarray")
+    level = np.floor(np.log2(np.maximum(rad, 1e-30) / max(float(rad.max()), 1e-30))).astype(np.int64)
+    level = np.maximum(level, -8)  # below 1/256 of the largest: one group
+    groups = [np.flatnonzero(level == k) for k in np.unique(level)]
+    trees = [cKDTree(c[g]) for g in groups]
+    reach = [float(rad[g].max()) for g in groups]
+    out = []
+    for x, (gx, tx) in enumerate(zip(groups, trees)):
+        if len(gx) > 1:
+            out.append(gx[tx.query_pairs(2.0 * reach[x], output_type="ndarray")])
+        for y in range(x + 1, len(groups)):
+            hits = tx.query_ball_tree(trees[y], reach[x] + reach[y])
+            n = np.fromiter((len(h) for h in hits), np.int64, len(hits))
+            if n.sum():
+                j = groups[y][np.concatenate([np.asarray(h, np.int64) for h in hits if h])]
+                out.append(np.stack([np.repeat(gx, n), j], 1))
+    if not out:
+        return np.zeros((0, 2), np.int64)
+    pairs = np.sort(np.concatenate(out).astype(np.int64).reshape(-1, 2), 1)
+    return np.unique(pairs, axis=0)
+
+
+def self_intersecting_pairs(vertices, faces, chunk: int = 200_000) -> np.ndarray:
+    """(N, 2) face index pairs of :func:`self_intersections`. Candidates: faces whose centroids
+    are closer than the sum of their circumradii (:func:`candidate_pairs`)."""
     v = np.asarray(vertices.detach().cpu() if hasattr(vertices, "detach") else vertices, dtype=np.float64)
     f = np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces, dtype=np.int64)
     none = np.zeros((0, 2), np.int64)
@@ -129,7 +158,7 @@ def self_intersecting_pairs(vertices, faces, chunk: int = 200_000) -> np.ndarray
     p = v[f]  # (F, 3, 3)
     c = p.mean(1)
     rad = np.linalg.norm(p - c[:, None], axis=2).max(1)
-    pairs = cKDTree(c).query_pairs(2.0 * float(rad.max()), output_type="ndarray")
+    pairs = candidate_pairs(c, rad)
     if len(pairs) == 0:
         return none
     a, b = pairs[:, 0], pairs[:, 1]

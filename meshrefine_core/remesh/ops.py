@@ -37,7 +37,11 @@ def _unit(x: torch.Tensor) -> torch.Tensor:
 
 
 def collapse_edges(
-    data: torch.Tensor, faces: torch.Tensor, topo: Topology, priority: torch.Tensor
+    data: torch.Tensor,
+    faces: torch.Tensor,
+    topo: Topology,
+    priority: torch.Tensor,
+    pinned: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Collapse an independent set of the edges with ``priority > 0``.
 
@@ -45,6 +49,8 @@ def collapse_edges(
     check below (link condition, valences, the geometry of the affected faces) holds
     for the simultaneous collapse. An interior edge with one boundary end point
     collapses onto that point (keeps the boundary); otherwise onto the midpoint.
+    ``pinned`` (V,) bool: an edge with one pinned end (neither on a boundary) collapses onto it,
+    which keeps its index and row bit for bit; edges with two pinned ends must have priority 0.
     Returns (data, faces, number collapsed); unused vertex rows stay (compact later).
     """
     V = data.shape[0]
@@ -67,9 +73,16 @@ def collapse_edges(
     bnd = topo.boundary_vertices()
     val = topo.vertex_valence()
     interior = topo.edge_count[wid] == 2
+    pin = None
+    if pinned is not None:  # the pinned end first: it survives in place
+        swap = pinned[b]
+        a, b = torch.where(swap, b, a), torch.where(swap, a, b)
+        pin = pinned[a]
 
     # Topology: no pinching of two boundaries, no valence-2 (fold) vertices, link condition.
     ok = ~(interior & bnd[a] & bnd[b])
+    if pin is not None:
+        ok &= ~(pin & (bnd[a] | bnd[b]))
     for j in range(2):
         o = topo.edge_opposite[wid, j]
         oc = o.clamp_min(0)
@@ -94,6 +107,8 @@ def collapse_edges(
     pa, pb = pos[a], pos[b]
     to_a = (interior & bnd[a] & ~bnd[b])[:, None]
     to_b = (interior & bnd[b] & ~bnd[a])[:, None]
+    if pin is not None:
+        to_a = to_a | pin[:, None]
     target = torch.where(to_a, pa, torch.where(to_b, pb, 0.5 * (pa + pb)))
     new_pos = pos.clone()
     new_pos[a] = target

@@ -14,6 +14,7 @@ import torch
 
 from ..mesh.normals import face_normals, mesh_normals
 from ..mesh.topology import build_topology, face_quality, remove_unused_vertices
+from . import confine
 from .ops import MIN_QUALITY, collapse_edges, flip_edges, split_edges
 
 
@@ -71,9 +72,8 @@ def remesh(
     are carried along (mean of the two source rows for new or merged vertices). The inputs
     are not modified.
 
-    ``movable`` (V,) bool confines the pass to a region: an edge collapses or flips only when
-    both its ends are movable, and splits only when one is (its new vertex is movable), so a
-    vertex that is not movable never moves and a face with no movable corner is never changed.
+    ``movable`` (V,) bool confines the pass to a region (the rules: remesh/confine.py): a vertex
+    that is not movable never moves and a face with no movable corner is never changed or created.
     The result's movable vertices are those whose carried rows came from movable ones: give the
     region as an attribute column to follow it (refine/region.py).
     """
@@ -92,10 +92,12 @@ def remesh(
     elen = _edge_lengths(pos, topo.edges)
     shortness = (1.0 - elen / min_len[topo.edges].mean(1)).clamp_min(0.0)
     prio = shortness + face_collapse_priority(pos, faces, topo, min_len)
+    pinned = None
     if movable is not None:
         movable = movable.to(torch.bool)
-        prio = prio * (movable[topo.edges[:, 0]] & movable[topo.edges[:, 1]]).to(prio.dtype)
-    data, faces, stats.collapsed = collapse_edges(data, faces, topo, prio)
+        prio = prio * confine.collapse_allowed(faces, topo, movable).to(prio.dtype)
+        pinned = ~movable
+    data, faces, stats.collapsed = collapse_edges(data, faces, topo, prio, pinned=pinned)
 
     for i in range(split_rounds):
         if data.shape[0] >= max_vertices:
@@ -110,7 +112,7 @@ def remesh(
         fold = folded_faces(pos, faces)
         prio[topo.face_edges[fold].reshape(-1)] = 0.0
         if movable is not None:
-            prio = prio * (movable[topo.edges[:, 0]] | movable[topo.edges[:, 1]]).to(prio.dtype)
+            prio = prio * confine.split_allowed(topo, movable).to(prio.dtype)
         data, faces, n = split_edges(data, faces, topo, prio)
         stats.split += n
         if movable is not None and n:  # the new vertices, appended, lie on edges with a movable end
@@ -120,7 +122,7 @@ def remesh(
 
     if flip:
         topo = build_topology(faces, data.shape[0])
-        allowed = None if movable is None else movable[topo.edges[:, 0]] & movable[topo.edges[:, 1]]
+        allowed = None if movable is None else confine.flip_allowed(topo, movable)
         faces, stats.flipped = flip_edges(data[:, :3], faces, topo, allowed=allowed)
 
     data, faces, _ = remove_unused_vertices(data, faces)
