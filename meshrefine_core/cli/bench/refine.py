@@ -19,6 +19,7 @@ its masks. Each row records the kinds, the seed and every fault's views and area
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -198,6 +199,7 @@ def bench_one(
     samples: int = 100_000,
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
+    competitors: int = 0,
 ) -> dict:
     """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row.
 
@@ -205,7 +207,9 @@ def bench_one(
     noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``.
     ``region``: a box (x0, y0, z0, x1, y1, z1) in the normalised frame: the row's run is the whole
     mesh's, and ``row["region"]`` adds a run of the coarse vertices inside the box alone
-    (:func:`region_record`)."""
+    (:func:`region_record`). ``competitors``: also run it beside that many busy processes and
+    record the slowdown (``row["competitors"]``: :func:`competition_record`)."""
+    from ...mesh.backend import use_policy_threads
     from ...refine import RefineParams, RefineTargets, refine_mesh, render_targets
 
     name = Path(path).stem
@@ -232,6 +236,10 @@ def bench_one(
     p = replace(params or RefineParams(), iters=int(iters))
     if region is not None:  # what a job gives stage 3 (coarse.ply is read as float32), for both runs
         v_c = v_c.astype(np.float32)
+    if competitors:  # the kernels loaded and the caches warm before the run that is compared
+        use_policy_threads()
+        refine_mesh(v_c, f_c, targets, rig, replace(p, iters=min(int(iters), 30)), device=device)
+        alone_threads = use_policy_threads()
     t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device)
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
@@ -253,6 +261,11 @@ def bench_one(
         "threads": torch.get_num_threads(),
         "params": changed_params(p),
     }
+    if competitors:
+        row["competitors"] = competition_record(
+            competitors, seconds, lambda: refine_mesh(v_c, f_c, targets, rig, p, device=device)
+        )
+        row["competitors"]["threads_alone"] = alone_threads
     if region is not None:
         row["region"] = region_record(
             (v_gt, f_gt), (v_c, f_c), (v_r, f_r), seconds, region, targets, rig, p, device, samples
@@ -273,9 +286,9 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
 
     (v_gt, f_gt), (v_c, f_c), (v_w, f_w) = gt, coarse, whole
     w = box_weights(v_c, box)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device, region=w)
-    seconds = time.perf_counter() - t
+    seconds, cpu = time.perf_counter() - t, time.process_time() - c
     lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
 
     def inside(x: np.ndarray) -> np.ndarray:
@@ -292,12 +305,37 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
         # vertices only duplicate (folded) faces use, in every run, region or not
         **outside_displacement(v_c, f_c, w, v_r),
         "seconds": round(seconds, 2),
+        "cpu_seconds": round(cpu, 2),
         "whole_seconds": round(whole_seconds, 2),
     }
     c0, cr, cw = out["coarse"]["chamfer"], out["refined"]["chamfer"], out["whole"]["chamfer"]
     out["improvement_share"] = round((c0 - cr) / (c0 - cw), 3) if c0 > cw else None
-    out["band"] = band_angles(v_c, f_c, w, p.region_falloff, {"refined": (v_r, f_r), "whole": (v_w, f_w)})
+    meshes = {"refined": (v_r, f_r), "whole": (v_w, f_w)}
+    out["band"] = band_angles(v_c, f_c, w, p.region_falloff, meshes, box=box)
     return out
+
+
+def competition_record(n: int, seconds_alone: float, run: Callable[[], object]) -> dict:
+    """``run()`` again beside ``n`` busy one-thread processes (cli/bench/competitors.py), with the threads
+    job/threads.py's policy chooses then: both wall times, their ratio (the slowdown), the threads,
+    and the load average just before."""
+    from ...mesh.backend import use_policy_threads
+    from .competitors import competing
+
+    load = os.getloadavg()[0]
+    with competing(n):
+        threads = use_policy_threads()  # job/threads.py: the policy sees the competitors
+        t = time.perf_counter()
+        run()
+        shared = time.perf_counter() - t
+    return {
+        "n": int(n),
+        "seconds_alone": round(seconds_alone, 2),
+        "seconds_shared": round(shared, 2),
+        "slowdown": round(shared / seconds_alone, 3) if seconds_alone > 0 else None,
+        "threads": threads,
+        "load_before": round(load, 2),
+    }
 
 
 def outside_displacement(v_c, f_c, w, v_r) -> dict:
@@ -312,18 +350,44 @@ def outside_displacement(v_c, f_c, w, v_r) -> dict:
     return {"outside_max_displacement": float(d.max()), "outside_removed_by_repair": int(((w == 0) & ~kept).sum())}
 
 
-def band_angles(v_c, f_c, w, width: float, meshes: dict) -> dict:
+def _angle_stats(x: np.ndarray) -> dict:
+    return {
+        "edges": int(len(x)),
+        "mean_deg": round(float(x.mean()), 2) if len(x) else None,
+        "p95_deg": round(float(np.percentile(x, 95)), 2) if len(x) else None,
+    }
+
+
+def border_curve(v_c, f_c, w, per_edge: int = 8) -> np.ndarray:
+    """(N, 3) points on the region's border line on the coarse mesh: its fixed vertices next to a
+    region vertex and ``per_edge`` points along each edge between two fixed vertices of a face
+    with a region corner."""
+    v, f = np.asarray(v_c, np.float64), np.asarray(f_c, np.int64)
+    fixed = np.asarray(w) == 0
+    mixed = f[~fixed[f].all(1) & fixed[f].any(1)]
+    e = np.unique(np.sort(np.concatenate([mixed[:, [0, 1]], mixed[:, [1, 2]], mixed[:, [2, 0]]]), 1), axis=0)
+    e = e[fixed[e[:, 0]] & fixed[e[:, 1]]]
+    t = (np.arange(1, per_edge + 1) / (per_edge + 1))[None, :, None]
+    along = (v[e[:, 0], None] * (1 - t) + v[e[:, 1], None] * t).reshape(-1, 3)
+    return np.concatenate([v[np.unique(mixed[fixed[mixed]])], along])
+
+
+def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
     """Per mesh, the mean and 95th percentile dihedral angle (degrees) of its edges whose midpoint
-    lies within ``width`` of the region's border (the fixed coarse surface, refine/region.py
-    ``border_points``; both sides): ``all`` of them, and ``moved``, those with an end that is not
-    one of the coarse input's fixed vertices (the edges between those are the user's own, as
-    faceted as the coarse mesh is). A step or crease at the border shows as larger angles."""
+    lies within ``width`` of the fixed coarse surface (refine/region.py ``border_points``; both
+    sides): ``all`` of them, and ``moved``, those with an end that is not one of the coarse input's
+    fixed vertices (the edges between those are the user's own, as faceted as the coarse mesh is).
+    With ``box``, the same zone for every mesh: ``inner``, the edges whose midpoint is in the box
+    and within ``width`` of the border line (:func:`border_curve`), and ``seam``, the edges between
+    two fixed coarse vertices with a face that is not all fixed (the border line itself; none in a
+    whole-mesh run). A step or crease at the border shows as larger angles."""
     from ...refine.region import border_points
 
     border = border_points(v_c, f_c, w == 0)
     if not len(border):
         return {}
     tree, fixed = cKDTree(border), cKDTree(np.asarray(v_c)[w == 0])
+    curve = cKDTree(border_curve(v_c, f_c, w)) if box is not None else None
     out = {}
     for name, (v, f) in meshes.items():
         m = trimesh.Trimesh(v, f, process=False)
@@ -333,14 +397,13 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict) -> dict:
         kept = fixed.query(m.vertices, workers=1)[0] == 0  # the coarse input's own fixed vertices
         moved = ~(kept[e[:, 0]] & kept[e[:, 1]])
         ang = np.degrees(m.face_adjacency_angles)
-        rec = {}
-        for key, sel in (("all", zone), ("moved", zone & moved)):  # moved: edges with a vertex that moved
-            x = ang[sel]
-            rec[key] = {
-                "edges": int(len(x)),
-                "mean_deg": round(float(x.mean()), 2) if len(x) else None,
-                "p95_deg": round(float(np.percentile(x, 95)), 2) if len(x) else None,
-            }
+        rec = {key: _angle_stats(ang[sel]) for key, sel in (("all", zone), ("moved", zone & moved))}
+        if curve is not None:
+            lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
+            in_box = ((mid >= lo) & (mid <= hi)).all(1)
+            rec["inner"] = _angle_stats(ang[in_box & (curve.query(mid, workers=1)[0] <= max(width, 1e-9))])
+            all_fixed = kept[m.faces].all(1)[m.face_adjacency]  # (E, 2): each face of the edge
+            rec["seam"] = _angle_stats(ang[~moved & ~all_fixed.all(1)])
         out[name] = rec
     return out
 
@@ -446,7 +509,17 @@ def format_row(r: dict) -> str:
             f"{'':<15} region: {reg['vertices_inside']} of {reg['vertices_inside'] + reg['vertices_fixed']} coarse "
             f"vertices, improvement {reg['improvement_share']} of the whole run's, outside max displacement "
             f"{reg['outside_max_displacement']:.2e} ({reg['outside_removed_by_repair']} removed by the repair), "
-            "band dihedral p95 (edges that moved) " + ", ".join(f"{k} {b['moved']['p95_deg']}" for k, b in band.items())
+            "band dihedral p95 (edges that moved) "
+            + ", ".join(f"{k} {b['moved']['p95_deg']}" for k, b in band.items())
+            + "; inner band p95 "
+            + ", ".join(f"{k} {b['inner']['p95_deg']}" for k, b in band.items() if "inner" in b)
+            + f"; seam mean {band.get('refined', {}).get('seam', {}).get('mean_deg')}"
+        )
+    comp = r.get("competitors")
+    if comp:
+        lines.append(
+            f"{'':<15} beside {comp['n']} busy process(es): {comp['seconds_shared']:.1f} s vs {comp['seconds_alone']:.1f} s "
+            f"alone, slowdown {comp['slowdown']:.2f}x (threads {comp['threads']}, load {comp['load_before']} before)"
         )
     return "\n".join(lines)
 
@@ -463,6 +536,7 @@ def bench_refine(
     samples: int = 100_000,
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
+    competitors: int = 0,
 ) -> list[dict]:
     """Benchmark refinement on ``meshes`` (default the shared meshes); prints a table, returns the rows.
 
@@ -480,7 +554,9 @@ def bench_refine(
     rows: list[dict] = []
     for pth in paths:
         try:
-            rows.append(bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region))
+            rows.append(
+                bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region, competitors)
+            )
         except Exception as e:  # noqa: BLE001 - one bad mesh is a failed row, not the end of the benchmark
             rows.append(failed_row(pth, e, iters, coarse, kinds, device, perturb_seed))
             log(format_row(rows[-1]))
@@ -510,4 +586,5 @@ JSON_KEYS = (
     "threads",
     "params",
     "region",
+    "competitors",
 )
