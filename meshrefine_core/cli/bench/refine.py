@@ -479,12 +479,6 @@ def format_row(r: dict) -> str:
             + ", ".join(f"{k} {b['inner']['p95_deg']}" for k, b in band.items() if "inner" in b)
             + f"; seam mean {band.get('refined', {}).get('seam', {}).get('mean_deg')}"
         )
-    comp = r.get("competitors")
-    if comp:
-        lines.append(
-            f"{'':<15} beside {comp['n']} busy process(es): {comp['seconds_shared']:.1f} s vs {comp['seconds_alone']:.1f} s "
-            f"alone, slowdown {comp['slowdown']:.2f}x (threads {comp['threads']}, load {comp['load_before']} before)"
-        )
     return "\n".join(lines)
 
 
