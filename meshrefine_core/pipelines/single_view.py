@@ -222,6 +222,8 @@ def _base_pipeline(models_params: dict | None, device: str, log):
         pipe.set_progress_bar_config(disable=True)
         pipe._base_scheduler_config = pipe.scheduler.config  # each run's scheduler is made from it
         place_pipeline(pipe, opts, device)
+        # where it computes (with CPU offload too), so a call needs no walk over the modules to find it
+        pipe._meshrefine_device = torch.device(device)
         log(
             f"single: SD 1.5 from {sd.path} [{sd.origin}], depth ControlNet from {cn.path} [{cn.origin}] on {device} "
             f"({str(dtype).replace('torch.', '')}) in {time.perf_counter() - t0:.1f} s"
@@ -310,7 +312,7 @@ def generate(pipe, depth: np.ndarray, p: Generation, on_step=None) -> np.ndarray
     fraction, scale = float(p.control_fraction), float(p.control_scale)
     if fraction <= 0.0:
         fraction, scale = 1.0, 0.0
-    device = pipe._execution_device
+    device = getattr(pipe, "_meshrefine_device", None) or pipe._execution_device
     cfg = uses_cfg(pipe, d.guidance_scale)
     out = pipe(
         prompt_embeds=text_embeddings(pipe, p.prompt, device, d.lora),
