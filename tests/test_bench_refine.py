@@ -151,3 +151,24 @@ def test_bench_robust_grid_runs_resumes_and_judges_the_goals(meshes, tmp_path):
     assert "mask-drop" in format_pivot(summary, "xclean_max", "x", ">6.2f")
     with pytest.raises(InputError, match="unknown variant"):
         bench_robust(good, variants=("sideways",), json_path=out, log=lines.append)
+
+
+def test_band_angles_inner_zone_and_seam_for_a_region():
+    import numpy as np
+
+    from meshrefine_core.cli.bench.refine import band_angles
+    from meshrefine_core.mesh.region import box_weights
+
+    m = trimesh.creation.icosphere(2)
+    v, f = np.asarray(m.vertices * 0.4), np.asarray(m.faces)
+    box = (-1, -1, 0.1, 1, 1, 1)
+    w = box_weights(v, box)
+    fixed = w == 0
+    mixed = f[~fixed[f].all(1)]
+    e = np.unique(np.sort(np.concatenate([mixed[:, [0, 1]], mixed[:, [1, 2]], mixed[:, [2, 0]]]), 1), axis=0)
+    seam = int((fixed[e[:, 0]] & fixed[e[:, 1]]).sum())
+    moved = v + np.random.default_rng(0).normal(0, 1e-3, v.shape)  # a "whole" run: no vertex is the input's
+    out = band_angles(v, f, w, 0.1, {"region": (v, f), "whole": (moved, f)}, box=box)
+    assert out["region"]["seam"]["edges"] == seam > 0  # the border line's edges, fixed at both ends
+    assert out["whole"]["seam"]["edges"] == 0
+    assert out["region"]["inner"]["edges"] == out["whole"]["inner"]["edges"] > 0  # one zone for both
