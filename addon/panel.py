@@ -105,8 +105,13 @@ class VIEW3D_PT_meshrefine_controls(_Base, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.meshrefine
         col = self.layout.column()
-        col.prop(s, "single_control", slider=True)
-        col.prop(s, "single_preset", expand=True)
+        col.prop(s, "guide_image")
+        if s.guide_image is None:
+            col.prop(s, "guide_image_file")
+        sub = col.column()
+        sub.enabled = s.guide_image is None and not s.guide_image_file.strip()  # a picture replaces stage 1
+        sub.prop(s, "single_control", slider=True)
+        sub.prop(s, "single_preset", expand=True)
         col.prop(s, "multiview_control", slider=True)
         col.prop(s, "iterations")
         col.prop(s, "region_mode")

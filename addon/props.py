@@ -129,6 +129,19 @@ class MeshRefineSettings(bpy.types.PropertyGroup):
         description="The vertex group (weights 0-1) of the coarse objects to refine; the rest stays as it is",
         default="",
     )
+    # image-guided stage 1 (docs/multiview.md "Your own picture"): read when a run starts (addon/guide_image.py)
+    guide_image: PointerProperty(
+        name="Picture",
+        type=bpy.types.Image,
+        description="Your picture of the object instead of stage 1's generated image: fitted onto the "
+        "start view's silhouette (a transparent background is used as the mask, else it is cut out)",
+    )
+    guide_image_file: StringProperty(
+        name="Picture file",
+        subtype="FILE_PATH",
+        default="",
+        description="An image file to use as the picture when no Blender image is chosen",
+    )
     decimate_faces: IntProperty(
         name="Decimate to", default=50_000, min=100, description="Target triangle count of 'Decimate a copy'"
     )

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import bpy
 
-from . import compat, reference, render, results, selection
+from . import compat, guide_image, reference, render, results, selection
 from . import job as jobmod
 from ._core import InputError, MeshRefineError, folder
 from ._core import runner as core_stages
@@ -72,7 +72,7 @@ def stages_for(step: str, texture: bool, override: str = "") -> list[str]:
     return names
 
 
-def job_params(settings, prefs) -> dict:
+def job_params(settings, prefs, job_root: str = "") -> dict:
     device = prefs.device if settings.device == "PREFS" else settings.device
     params = {
         "prompt": settings.prompt,
@@ -85,6 +85,7 @@ def job_params(settings, prefs) -> dict:
     }
     if prefs.models_dir:
         params["models"] = {"dir": bpy.path.abspath(prefs.models_dir)}
+    params["single"]["image"] = guide_image.single_image(settings, job_root)  # "": generate
     return params
 
 
@@ -121,7 +122,7 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     names = stages_for(step, settings.texture, stages_override)
     if not prefs.worker_plugins.strip():  # plug-in stages are known to the worker only
         core_stages.ordered(names)  # unknown names → a clear error
-    if "single" in names and not settings.prompt.strip():
+    if "single" in names and not settings.prompt.strip() and not guide_image.is_set(settings):
         raise InputError("the prompt is empty", "describe the object you want, e.g. 'a cute mouse'")
     coarse = selection.collect(context, max_faces=int(prefs.max_faces))
     ref = None
@@ -134,7 +135,7 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
         root,
         coarse.vertices,
         coarse.faces,
-        job_params(settings, prefs),
+        job_params(settings, prefs, root),
         azimuth,
         source={"blender": {"objects": coarse.objects, "file": bpy.data.filepath}},
         region=coarse.region,

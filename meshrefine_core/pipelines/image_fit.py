@@ -28,6 +28,8 @@ import torch
 from scipy import ndimage
 
 FIT_METHODS = ("search", "gradient", "moments")
+#: grid_sample mode: bilinear makes the IoU piecewise linear in a shift, flat between whole-pixel alignments
+MODE = "bicubic"
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,10 @@ class FitOptions:
     method: str = "search"  # one of FIT_METHODS
     max_rotation_deg: float = 10.0  # 0: scale and translation only
     min_step_px: float = 1 / 32  # search: stop when a step moves the silhouette's edge less than this
+    max_evaluations: int = 400  # search: per level (a picture of another shape drifts on and on)
+    #: both masks blurred by this σ (target pixels) for the soft IoU: without it bilinear sampling is
+    #: sharper at whole-pixel offsets than between them, and the IoU's optimum is pulled toward them
+    smooth_px: float = 1.0
     gradient_iters: int = 200
 
 
@@ -118,9 +124,11 @@ def moments_start(src: np.ndarray, tgt: np.ndarray, max_rotation_deg: float = 10
 
 
 # --------------------------------------------------------------------------- sampling
-def prefilter(plane: np.ndarray, scale: float) -> np.ndarray:
-    """Gaussian antialiasing of a plane about to be shrunk by ``scale`` (σ = (1/scale − 1)/2 pixels)."""
-    sigma = (1.0 / scale - 1.0) / 2.0 if scale < 1 else 0.0
+def prefilter(plane: np.ndarray, scale: float, blur_px: float = 0.0) -> np.ndarray:
+    """Gaussian antialiasing of a plane about to be shrunk by ``scale`` (σ = (1/scale − 1)/2 pixels),
+    and a blur of ``blur_px`` pixels of the result (σ = blur_px / scale here) on top."""
+    alias = (1.0 / scale - 1.0) / 2.0 if scale < 1 else 0.0
+    sigma = math.hypot(alias, blur_px / scale)
     a = np.asarray(plane, np.float32)
     if sigma <= 0.05:
         return a
@@ -156,9 +164,7 @@ def _similarity(p) -> Similarity:
 def _sample(src: torch.Tensor, params: torch.Tensor, dst_shape: tuple[int, int], fill: float = 0.0) -> torch.Tensor:
     """(C, H, W) picture planes sampled at the target grid (bilinear; ``fill`` outside the picture)."""
     g = _grid(params, tuple(src.shape[-2:]), dst_shape)
-    out = torch.nn.functional.grid_sample(
-        (src - fill)[None], g, mode="bilinear", padding_mode="zeros", align_corners=False
-    )
+    out = torch.nn.functional.grid_sample((src - fill)[None], g, mode=MODE, padding_mode="zeros", align_corners=False)
     return out[0] + fill
 
 
@@ -183,26 +189,50 @@ def hard_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- refinement
-def _compass(score, p: torch.Tensor, unit: torch.Tensor, coords, lim: float, step: float, stop: float):
-    """Compass search of ``score`` from ``p``: each coordinate ± ``step`` × its ``unit``, the first move
-    that improves kept, the step halved when none does, until it is below ``stop``. (p, evaluations)."""
-    best, n = score(p), 1
-    while step >= stop:
-        moved = False
+def _compass(score, p: torch.Tensor, unit: torch.Tensor, coords, lim: float, step: float, stop: float, most: int):
+    """Pattern search (Hooke–Jeeves) of ``score`` from ``p``: a sweep tries each coordinate ± ``step`` ×
+    its ``unit`` and keeps what improves; after an improving sweep the same overall move is tried
+    again from there (the pattern move, so a diagonal ridge is climbed in strides, not a zigzag); a
+    sweep that improves nothing halves the step, down to ``stop`` or ``most`` evaluations. (p, evaluations)."""
+    n = 0
+
+    def value(q: torch.Tensor) -> float:
+        nonlocal n
+        n += 1
+        return -math.inf if abs(float(q[3])) > lim + 1e-12 else score(q)
+
+    def sweep(q: torch.Tensor, sq: float) -> tuple[torch.Tensor, float]:
         for k in coords:
             for sign in (1.0, -1.0):
-                q = p.clone()
-                q[k] += sign * step * unit[k]
-                if k == 3 and abs(float(q[3])) > lim:
-                    continue
-                s = score(q)
-                n += 1
-                if s > best + 1e-9:
-                    p, best, moved = q, s, True
+                r = q.clone()
+                r[k] += sign * step * unit[k]
+                sr = value(r)
+                if sr > sq + 1e-9:
+                    q, sq = r, sr
                     break
-        if not moved:
+        return q, sq
+
+    best = value(p)
+    while step >= stop and n < most:
+        q, sq = sweep(p, best)
+        if sq <= best:
             step /= 2
+            continue
+        while n < most:  # pattern moves while they pay
+            r = q + (q - p)
+            p, best = q, sq
+            q, sq = sweep(r, value(r))
+            if sq <= best:
+                break
     return p, n
+
+
+def _planes(src_mask: np.ndarray, tgt: np.ndarray, scale: float, factor: int, smooth: float):
+    """(1, h, w) picture and (H/factor, W/factor) target tensors for the soft IoU at 1/factor size."""
+    t = _shrink(tgt, factor)
+    if smooth > 0:
+        t = ndimage.gaussian_filter(t, smooth, mode="constant")
+    return torch.from_numpy(prefilter(src_mask, scale / factor, smooth))[None], torch.from_numpy(t)
 
 
 def _search(src_mask: np.ndarray, tgt: np.ndarray, start: Similarity, radius: float, opts: FitOptions):
@@ -214,8 +244,7 @@ def _search(src_mask: np.ndarray, tgt: np.ndarray, start: Similarity, radius: fl
     lim = math.radians(opts.max_rotation_deg)
     n = 0
     for factor, step, stop in ((2, 4.0, 0.5), (1, 0.5, opts.min_step_px)):
-        t = torch.from_numpy(_shrink(tgt, factor))
-        src = torch.from_numpy(prefilter(src_mask, start.scale / factor))[None]
+        src, t = _planes(src_mask, tgt, start.scale, factor, opts.smooth_px)
         half = torch.tensor([0.0, math.log(factor), 0.0, 0.0], dtype=torch.float64)
         level = torch.tensor([1.0, 1 / factor, 1 / factor, 1.0], dtype=torch.float64)
 
@@ -223,7 +252,7 @@ def _search(src_mask: np.ndarray, tgt: np.ndarray, start: Similarity, radius: fl
             q = torch.cat([q[:1] - half[1:2], q[1:] * level[1:]])
             return float(soft_iou(_sample(src, q.float(), tuple(t.shape))[0], t))
 
-        p, k = _compass(score, p, unit, coords, lim, step, stop)
+        p, k = _compass(score, p, unit, coords, lim, step, stop, opts.max_evaluations)
         n += k
     return _similarity(p), n
 
@@ -274,11 +303,10 @@ def fit_similarity(src_mask: np.ndarray, tgt_mask: np.ndarray, opts: FitOptions 
         with torch.no_grad():
             sim, n = _search(src_mask, tgt, start, radius, opts)
     else:
-        src = torch.from_numpy(prefilter(src_mask, start.scale))[None]
-        sim, n = _gradient(src, torch.from_numpy(tgt), start, radius, opts)
-    src = torch.from_numpy(prefilter(src_mask, start.scale))[None]
+        sim, n = _gradient(*_planes(src_mask, tgt, start.scale, 1, opts.smooth_px), start, radius, opts)
+    src, t = _planes(src_mask, tgt, start.scale, 1, opts.smooth_px)
     with torch.no_grad():
-        soft = [float(soft_iou(_sample(src, _params(s), tgt.shape)[0], torch.from_numpy(tgt))) for s in (start, sim)]
+        soft = [float(soft_iou(_sample(src, _params(s), tgt.shape)[0], t)) for s in (start, sim)]
     if soft[1] < soft[0]:  # never worse than the start
         sim = start
     return FitResult(sim, hard_iou(warp_plane(src_mask, sim, tgt.shape), tgt), iou0, opts.method, n + 1)
