@@ -342,6 +342,19 @@ def test_changed_keep_gb_does_not_rerun_a_stage(job, monkeypatch):
     assert run_stages(job, ["toy_prompt"]) == {"toy_prompt": "ran"}
 
 
+def test_cli_run_honours_the_jobs_model_budget(tmp_path, monkeypatch):
+    """``meshrefine run --set models.keep_gb=G`` bounds the process's resident cache as the worker's does."""
+    from pathlib import Path
+
+    from meshrefine_core.job.cache import RESIDENT
+
+    monkeypatch.setattr(RESIDENT, "keep_gb", 8.0)
+    spot = Path(__file__).resolve().parent.parent / "meshrefine_core/data/meshes/spot.obj"
+    argv = ["run", str(spot), "--prompt", "x", "--job", str(tmp_path / "j"), "--stages", "render", "--quiet"]
+    assert main([*argv, "--set", "models.keep_gb=0.5"]) == 0
+    assert RESIDENT.keep_gb == 0.5
+
+
 def test_changed_prompt_reruns_the_stage_and_what_follows(job):
     assert run_stages(job, ["toy_prompt", "toy_after"]) == {"toy_prompt": "ran", "toy_after": "ran"}
     assert run_stages(job, ["toy_prompt", "toy_after"]) == {"toy_prompt": "skipped", "toy_after": "skipped"}

@@ -25,6 +25,7 @@ from typing import Callable
 
 from ..job.errors import EXIT_CANCELLED, EXIT_ERROR, EXIT_OK, Cancelled, MeshRefineError, NotAvailableYet
 from ..job.progress import TqdmProgress
+from ..job.threads import configure_env
 
 
 def _say(msg: str) -> None:
@@ -55,6 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ..job.folder import deep_merge
     from ..job.params import parse_overrides
     from ..job.runner import PIPELINE_ORDER, check_params, parse_stage_list, run_stages
+    from ..job.worker import use_job_budget
     from ..stages.prepare import prepare_job
 
     params = {"prompt": args.prompt, "negative_prompt": args.negative_prompt, "seed": args.seed, "device": args.device}
@@ -76,6 +78,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for line in report.lines():
         _say(f"input: {line}")
     _get_models(job, stages, force=args.force)
+    use_job_budget(job.params)  # models.keep_gb: what stays loaded between this run's stages
     bar = TqdmProgress(not args.quiet)
     try:
         result = run_stages(job, stages, progress=bar, device=device, force=args.force, log=_say)
@@ -109,10 +112,12 @@ def _run_job_stage(args: argparse.Namespace, stage: str, overrides: dict) -> "Pa
     from ..job.device import resolve_device
     from ..job.folder import JobDir
     from ..job.runner import apply_overrides, run_stages
+    from ..job.worker import use_job_budget
 
     device = resolve_device(args.device)
     job = JobDir.open(args.job_dir)
     apply_overrides(job, overrides)  # checked first; only what passed is saved
+    use_job_budget(job.params)
     bar = TqdmProgress(not args.quiet)
     try:
         run_stages(job, [stage], progress=bar, device=device, force=args.force, log=_say)
@@ -289,6 +294,13 @@ def build_parser() -> argparse.ArgumentParser:
         "whole-mesh run inside the box (the row's 'region')",
     )
     br.add_argument(
+        "--competitors",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run beside N busy one-thread processes and report the slowdown (wall time vs alone)",
+    )
+    br.add_argument(
         "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field (repeatable)"
     )
     br.add_argument("--json", default=None, help="write results as JSON here")
@@ -423,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Ctrl-C and SIGTERM stop the command the same way: the stage that was running is recorded as
     cancelled in job.json, and the finished ones are kept."""
+    configure_env()  # the thread pools' wait policy, before a command imports torch (job/threads.py)
     parser = build_parser()
     previous = _stop_on_sigterm()
     try:

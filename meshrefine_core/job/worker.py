@@ -39,6 +39,7 @@ from .device import resolve_device
 from .errors import EXIT_CANCELLED, EXIT_ERROR, EXIT_OK, Cancelled, MeshRefineError
 from .params import ModelCacheParams, parse_overrides
 from .progress import CancelToken, ProgressEvent
+from .threads import configure_env
 
 
 class Emitter:
@@ -181,8 +182,7 @@ def run_request(req: Request, emit, cancel: CancelToken, keep_gb: float = DEFAUL
         job = JobDir.open(req.job)
         apply_overrides(job, req.overrides)
         device = resolve_device(req.device or job.params.get("device"))
-        budget = ModelCacheParams.of(job.params.get("models")).keep_gb
-        RESIDENT.keep_gb = keep_gb if budget is None else budget
+        use_job_budget(job.params, keep_gb)
         emit("started", job=os.path.abspath(req.job), stages=names, pid=os.getpid(), device=device)
 
         def progress(ev: ProgressEvent) -> None:
@@ -224,6 +224,13 @@ def run_request(req: Request, emit, cancel: CancelToken, keep_gb: float = DEFAUL
         return EXIT_ERROR
 
 
+def use_job_budget(params: dict, default: float = DEFAULT_KEEP_GB) -> float:
+    """The resident cache's budget for a run: the job's ``models.keep_gb``, else ``default``; returns it."""
+    budget = ModelCacheParams.of(params.get("models")).keep_gb
+    RESIDENT.keep_gb = default if budget is None else budget
+    return RESIDENT.keep_gb
+
+
 def models_report(before: CacheStats) -> dict:
     """The resident cache since ``before``: loads, hits, evictions, what stays (slot → GB) and the budget."""
     d = RESIDENT.stats.since(before)
@@ -245,6 +252,7 @@ def usage_error(emit) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """The one-shot worker (``--serve``: the resident one, job/resident.py)."""
+    configure_env()  # the thread pools' wait policy, before a stage imports torch (job/threads.py)
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--serve" in argv:
         from .resident import main as serve

@@ -74,6 +74,35 @@ def enabled() -> bool:
     return bool(_STATE["ok"])
 
 
+def set_threads(n: int) -> dict:
+    """Run the compiled kernels and torch's CPU ops on ``n`` threads (at most numba's launched pool);
+    returns :func:`thread_counts`. How many, and how they wait, is job/threads.py's policy."""
+    n = max(1, int(n))
+    if numba is not None:  # first: launching numba's OpenMP pool sets the OpenMP thread count torch reads too
+        numba.set_num_threads(min(n, int(numba.config.NUMBA_NUM_THREADS)))
+    torch.set_num_threads(n)
+    return thread_counts()
+
+
+def use_policy_threads() -> dict:
+    """:func:`set_threads` with job/threads.py's count for now (the cores left free by other processes)."""
+    from ..job.threads import threads_now
+
+    return set_threads(threads_now())
+
+
+def thread_counts() -> dict:
+    """The threads in use now: torch's, numba's and numba's threading layer (None before its first parallel kernel)."""
+    out = {"torch": torch.get_num_threads(), "numba": None, "numba_layer": None}
+    if numba is not None:
+        out["numba"] = int(numba.get_num_threads())
+        try:
+            out["numba_layer"] = numba.threading_layer()
+        except ValueError:  # no parallel kernel has run yet
+            out["numba_layer"] = None
+    return out
+
+
 def use_compiled(*tensors: torch.Tensor) -> bool:
     """The backend of an op on ``tensors``: compiled where all are CPU tensors and :func:`enabled`, else torch."""
     return all(t.device.type == "cpu" for t in tensors) and enabled()

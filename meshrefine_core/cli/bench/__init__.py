@@ -24,6 +24,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         perturb_seed=args.perturb_seed,
         params=RefineParams.from_params(parse_overrides(args.set)),
         region=parse_box(args.region) if args.region else None,
+        competitors=args.competitors,
     )
     failed = [r["mesh"] for r in rows if r.get("error")]
     if failed:

@@ -19,6 +19,7 @@ its masks. Each row records the kinds, the seed and every fault's views and area
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -198,6 +199,7 @@ def bench_one(
     samples: int = 100_000,
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
+    competitors: int = 0,
 ) -> dict:
     """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row.
 
@@ -205,7 +207,9 @@ def bench_one(
     noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``.
     ``region``: a box (x0, y0, z0, x1, y1, z1) in the normalised frame: the row's run is the whole
     mesh's, and ``row["region"]`` adds a run of the coarse vertices inside the box alone
-    (:func:`region_record`)."""
+    (:func:`region_record`). ``competitors``: also run it beside that many busy processes and
+    record the slowdown (``row["competitors"]``: :func:`competition_record`)."""
+    from ...mesh.backend import use_policy_threads
     from ...refine import RefineParams, RefineTargets, refine_mesh, render_targets
 
     name = Path(path).stem
@@ -232,6 +236,10 @@ def bench_one(
     p = replace(params or RefineParams(), iters=int(iters))
     if region is not None:  # what a job gives stage 3 (coarse.ply is read as float32), for both runs
         v_c = v_c.astype(np.float32)
+    if competitors:  # the kernels loaded and the caches warm before the run that is compared
+        use_policy_threads()
+        refine_mesh(v_c, f_c, targets, rig, replace(p, iters=min(int(iters), 30)), device=device)
+        alone_threads = use_policy_threads()
     t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device)
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
@@ -253,6 +261,11 @@ def bench_one(
         "threads": torch.get_num_threads(),
         "params": changed_params(p),
     }
+    if competitors:
+        row["competitors"] = competition_record(
+            competitors, seconds, lambda: refine_mesh(v_c, f_c, targets, rig, p, device=device)
+        )
+        row["competitors"]["threads_alone"] = alone_threads
     if region is not None:
         row["region"] = region_record(
             (v_gt, f_gt), (v_c, f_c), (v_r, f_r), seconds, region, targets, rig, p, device, samples
@@ -300,6 +313,29 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
     meshes = {"refined": (v_r, f_r), "whole": (v_w, f_w)}
     out["band"] = band_angles(v_c, f_c, w, p.region_falloff, meshes, box=box)
     return out
+
+
+def competition_record(n: int, seconds_alone: float, run: Callable[[], object]) -> dict:
+    """``run()`` again beside ``n`` busy one-thread processes (cli/bench/competitors.py), with the threads
+    job/threads.py's policy chooses then: both wall times, their ratio (the slowdown), the threads,
+    and the load average just before."""
+    from ...mesh.backend import use_policy_threads
+    from .competitors import competing
+
+    load = os.getloadavg()[0]
+    with competing(n):
+        threads = use_policy_threads()  # job/threads.py: the policy sees the competitors
+        t = time.perf_counter()
+        run()
+        shared = time.perf_counter() - t
+    return {
+        "n": int(n),
+        "seconds_alone": round(seconds_alone, 2),
+        "seconds_shared": round(shared, 2),
+        "slowdown": round(shared / seconds_alone, 3) if seconds_alone > 0 else None,
+        "threads": threads,
+        "load_before": round(load, 2),
+    }
 
 
 def outside_displacement(v_c, f_c, w, v_r) -> dict:
@@ -479,6 +515,12 @@ def format_row(r: dict) -> str:
             + ", ".join(f"{k} {b['inner']['p95_deg']}" for k, b in band.items() if "inner" in b)
             + f"; seam mean {band.get('refined', {}).get('seam', {}).get('mean_deg')}"
         )
+    comp = r.get("competitors")
+    if comp:
+        lines.append(
+            f"{'':<15} beside {comp['n']} busy process(es): {comp['seconds_shared']:.1f} s vs {comp['seconds_alone']:.1f} s "
+            f"alone, slowdown {comp['slowdown']:.2f}x (threads {comp['threads']}, load {comp['load_before']} before)"
+        )
     return "\n".join(lines)
 
 
@@ -494,6 +536,7 @@ def bench_refine(
     samples: int = 100_000,
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
+    competitors: int = 0,
 ) -> list[dict]:
     """Benchmark refinement on ``meshes`` (default the shared meshes); prints a table, returns the rows.
 
@@ -511,7 +554,9 @@ def bench_refine(
     rows: list[dict] = []
     for pth in paths:
         try:
-            rows.append(bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region))
+            rows.append(
+                bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region, competitors)
+            )
         except Exception as e:  # noqa: BLE001 - one bad mesh is a failed row, not the end of the benchmark
             rows.append(failed_row(pth, e, iters, coarse, kinds, device, perturb_seed))
             log(format_row(rows[-1]))
@@ -541,4 +586,5 @@ JSON_KEYS = (
     "threads",
     "params",
     "region",
+    "competitors",
 )
