@@ -64,6 +64,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         params["models"] = {"dir": str(Path(args.models_dir).resolve())}
     if args.image:  # the picture instead of stage 1's generation (stages/guide_image.py)
         params["single"] = {"image": str(Path(args.image).expanduser().resolve())}
+    elif not args.prompt.strip() and "single" in (args.stages or "single"):
+        from ..job.errors import InputError
+
+        raise InputError("no prompt", "give one, e.g. --prompt 'a cute mouse', or a picture: --image FILE")
     deep_merge(params, parse_overrides(args.set))
     stages = (
         parse_stage_list(args.stages)
