@@ -319,3 +319,35 @@ def test_untangle_removes_a_pleat_locally():
     assert before > 0 and after == 0 and self_intersections(v2, s.faces) == 0
     moved = np.abs(v2 - v).max(1) > 0
     assert moved[10] and moved.sum() < 0.1 * len(v)  # only around the pleat
+
+
+def test_intersections_among_some_faces_are_those_of_the_full_search():
+    """untangle re-checks only the faces it moved: the pairs ``among`` finds are exactly the full
+    search's pairs that hold one of those faces."""
+    from meshrefine_core.mesh.checks import self_intersecting_pairs
+
+    s = trimesh.creation.icosphere(3)
+    v = np.concatenate([s.vertices, s.vertices * 0.7 + [0.45, 0.05, 0.0]])
+    f = np.concatenate([s.faces, s.faces + len(s.vertices)])
+    full = self_intersecting_pairs(v, f)
+    assert len(full) > 20
+    among = np.zeros(len(f), bool)
+    among[np.random.default_rng(0).choice(len(f), 300, replace=False)] = True
+    want = {tuple(sorted(p)) for p in full.tolist() if among[p[0]] or among[p[1]]}
+    got = {tuple(sorted(p)) for p in self_intersecting_pairs(v, f, among=among).tolist()}
+    assert got == want and len(want) > 0
+
+
+def test_untangle_stops_when_it_stalls(monkeypatch):
+    """Two spheres crossing along a circle cannot be smoothed apart locally: untangle gives up after
+    ``stall`` rounds without progress instead of running all of ``rounds``."""
+    import meshrefine_core.mesh.checks as checks
+    from meshrefine_core.remesh.repair import untangle
+
+    s = trimesh.creation.icosphere(2)
+    v = np.concatenate([s.vertices, s.vertices + [0.53, 0.01, 0.02]])
+    f = np.concatenate([s.faces, s.faces + len(s.vertices)])
+    calls, search = [], checks.self_intersecting_pairs
+    monkeypatch.setattr(checks, "self_intersecting_pairs", lambda *a, **k: calls.append(1) or search(*a, **k))
+    _, before, after = untangle(v, f, rounds=500, stall=5)
+    assert before > 20 and after > 0 and len(calls) < 200

@@ -151,7 +151,9 @@ for _s in [
         # with a region: the weights and the masks stage's composited targets (refine/region.py)
         optional_inputs=["region.npy", *_views("target_normal", "multiview"), *_views("target_mask", "multiview")],
         param_keys=["seed"],
-        version="2",  # 2: robust weights (consistency, silhouette band, normal alignment) on by default
+        # 2: robust weights (consistency, silhouette band, normal alignment) on by default;
+        # 3: the final untangle runs up to 200 rounds, until no faces cross or it stalls
+        version="3",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

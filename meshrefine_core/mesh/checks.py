@@ -147,9 +147,26 @@ def candidate_pairs(c: np.ndarray, rad: np.ndarray) -> np.ndarray:
     return np.unique(pairs, axis=0)
 
 
-def self_intersecting_pairs(vertices, faces, chunk: int = 200_000) -> np.ndarray:
+def _pairs_with(c: np.ndarray, rad: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, 2) index pairs i < j, one of them in ``idx``, that include every touching pair of spheres
+    with one in ``idx`` (one ball query per sphere of ``idx``, reach its radius + the largest)."""
+    from scipy.spatial import cKDTree
+
+    if len(idx) == 0:
+        return np.zeros((0, 2), np.int64)
+    hits = cKDTree(c).query_ball_point(c[idx], rad[idx] + float(rad.max()))
+    n = np.fromiter((len(h) for h in hits), np.int64, len(hits))
+    j = np.concatenate([np.asarray(h, np.int64) for h in hits]) if n.sum() else np.zeros(0, np.int64)
+    i = np.repeat(idx, n)
+    pairs = np.sort(np.stack([i, j], 1)[i != j], 1)
+    return np.unique(pairs, axis=0)
+
+
+def self_intersecting_pairs(vertices, faces, chunk: int = 200_000, among=None) -> np.ndarray:
     """(N, 2) face index pairs of :func:`self_intersections`. Candidates: faces whose centroids
-    are closer than the sum of their circumradii (:func:`candidate_pairs`)."""
+    are closer than the sum of their circumradii (:func:`candidate_pairs`). ``among`` (F,) bool:
+    only the pairs with at least one of these faces (a repair that moved a few faces re-checks
+    just those)."""
     v = np.asarray(vertices.detach().cpu() if hasattr(vertices, "detach") else vertices, dtype=np.float64)
     f = np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces, dtype=np.int64)
     none = np.zeros((0, 2), np.int64)
@@ -158,7 +175,7 @@ def self_intersecting_pairs(vertices, faces, chunk: int = 200_000) -> np.ndarray
     p = v[f]  # (F, 3, 3)
     c = p.mean(1)
     rad = np.linalg.norm(p - c[:, None], axis=2).max(1)
-    pairs = candidate_pairs(c, rad)
+    pairs = candidate_pairs(c, rad) if among is None else _pairs_with(c, rad, np.flatnonzero(among))
     if len(pairs) == 0:
         return none
     a, b = pairs[:, 0], pairs[:, 1]

@@ -56,7 +56,8 @@ class RefineParams(Params):
     # extra Laplacian where the six horizontal views see the surface poorly (top, bottom)
     unseen_smoothing: float = bounded(4.0, 0, 1000)
     #: at the end, smooth the surface locally where faces cross (pleats), at most this many rounds
-    untangle_rounds: int = bounded(20, 0, 1000)
+    #: (it stops sooner when none cross or 20 rounds in a row remove none: remesh/repair.py untangle)
+    untangle_rounds: int = bounded(200, 0, 1000)
     # robustness to faulty views (refine/robust.py, docs/refine.md "Robustness to faulty views"):
     # per-view, per-pixel weights on both images of the loss, computed at the start (IRLS: every
     # ``irls_every`` steps). On by default: what the benchmark found to help under faulty views

@@ -89,11 +89,12 @@ def make_manifold(vertices, faces, return_source: bool = False):
 
 
 def untangle(
-    vertices, faces, rounds: int = 20, step: float = 0.5, ring: int = 1, movable=None
+    vertices, faces, rounds: int = 20, step: float = 0.5, ring: int = 1, movable=None, stall: int = 20
 ) -> tuple[np.ndarray, int, int]:
     """Smooth self-intersections away: the vertices of crossing faces (and ``ring`` rings around
-    them) move ``step`` of the way to their neighbours' mean, until none cross or ``rounds`` ran;
-    with ``movable`` (V,) bool only those vertices move.
+    them) move ``step`` of the way to their neighbours' mean, until none cross, ``rounds`` ran, or
+    ``stall`` rounds in a row found no fewer crossings than the best so far; with ``movable`` (V,)
+    bool only those vertices move. Each round re-checks only the faces it moved.
 
     Local pleats left by an optimisation are a few faces wide; this flattens exactly them and
     leaves the rest of the surface alone. Returns (vertices, crossings before, crossings after).
@@ -108,9 +109,10 @@ def untangle(
     adj = ((adj + adj.T) > 0).astype(np.float64)
     deg = np.asarray(adj.sum(1)).ravel()
     pairs = self_intersecting_pairs(v, f)
-    before = len(pairs)
+    before = best = len(pairs)
+    since_best = 0
     for _ in range(rounds):
-        if len(pairs) == 0:
+        if len(pairs) == 0 or since_best >= stall:
             break
         sel = np.zeros(V, bool)
         sel[f[pairs.reshape(-1)].reshape(-1)] = True
@@ -120,5 +122,9 @@ def untangle(
             sel &= np.asarray(movable, bool)
         mean = (adj @ v) / np.maximum(deg, 1)[:, None]
         v[sel] += step * (mean[sel] - v[sel])
-        pairs = self_intersecting_pairs(v, f)
+        # only faces with a moved corner can have begun or stopped crossing: re-check those
+        moved = sel[f].any(1)
+        kept = pairs[~(moved[pairs[:, 0]] | moved[pairs[:, 1]])]
+        pairs = np.unique(np.concatenate([kept, np.sort(self_intersecting_pairs(v, f, among=moved), 1)]), axis=0)
+        best, since_best = (len(pairs), 0) if len(pairs) < best else (best, since_best + 1)
     return v, before, len(pairs)
