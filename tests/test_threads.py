@@ -23,22 +23,19 @@ def test_configure_env_sets_what_is_unset_and_keeps_the_users():
     got = threads.configure_env(env)
     assert env["OMP_WAIT_POLICY"] == "ACTIVE" and got["OMP_WAIT_POLICY"] == "ACTIVE"
     assert env["KMP_BLOCKTIME"] == "0"
-    assert set(got) == set(threads.WAIT_ENV)
+    assert set(got) == {*threads.WAIT_ENV, *threads.COUNT_ENV}
+    assert got["OMP_NUM_THREADS"] == got["NUMBA_NUM_THREADS"] == str(threads.cores_available())
+    assert threads.configure_env({threads.ENV_THREADS: "1"})["NUMBA_NUM_THREADS"] == "1"
 
 
-@pytest.mark.parametrize(
-    "cores,busy,fixed,expected", [(2, 0, None, 2), (2, 1, None, 1), (2, 3, None, 1), (8, 3, None, 5), (2, 3, "3", 3)]
-)
-def test_thread_count(cores, busy, fixed, expected):
-    assert threads.thread_count(cores, busy, fixed) == expected
+@pytest.mark.parametrize("cores,fixed,expected", [(2, None, 2), (8, None, 8), (2, "3", 3), (2, "0", 1)])
+def test_thread_count(cores, fixed, expected):
+    assert threads.thread_count(cores, fixed) == expected
 
 
-def test_procs_running_reads_proc_stat(tmp_path):
-    stat = tmp_path / "stat"
-    stat.write_text("cpu  1 2 3\nprocs_running 5\nprocs_blocked 0\n")
-    assert threads.procs_running(str(stat)) == 5
-    assert threads.procs_running(str(tmp_path / "none")) is None
-    assert threads.cores_available() >= 1
+def test_threads_now_is_the_affinity_unless_fixed():
+    assert threads.threads_now({}) == threads.cores_available() >= 1
+    assert threads.threads_now({threads.ENV_THREADS: "1"}) == 1
 
 
 def test_the_entries_set_the_wait_policy_before_torch_loads():
@@ -49,7 +46,7 @@ def test_the_entries_set_the_wait_policy_before_torch_loads():
         "main(['models', 'list'])\n"
         "print('TORCH' if 'torch' in sys.modules else 'NO-TORCH', os.environ.get('OMP_WAIT_POLICY'))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in threads.WAIT_ENV}
+    env = {k: v for k, v in os.environ.items() if k not in (*threads.WAIT_ENV, *threads.COUNT_ENV)}
     env["PYTHONPATH"] = str(ROOT)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.stdout.strip().splitlines()[-1] == "NO-TORCH PASSIVE", out.stderr[-2000:]
