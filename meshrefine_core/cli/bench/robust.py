@@ -101,7 +101,7 @@ def bench_robust(
         if (p.stem, t, int(s), v, int(iters)) not in done
     ]
     log(f"{len(todo)} cells to run ({len(done)} already in {out}), {jobs} at a time")
-    env = {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MESHREFINE_THREADS": "1"}
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the worker processes inherit one thread each
     try:
