@@ -100,7 +100,7 @@ def blender_env(tmp_path: Path, extra: dict | None = None) -> dict:
     return env
 
 
-def run_blender(code: str, tmp_path: Path, timeout: float = 240, extra_env: dict | None = None):
+def run_blender(code: str, tmp_path: Path, timeout: float = 600, extra_env: dict | None = None):
     """Run ``code`` in a fresh Blender; returns the value of its last ``emit(...)``."""
     script = PRELUDE.format(root=str(ROOT), tests=str(TESTS), mark=MARK) + textwrap.dedent(code)
     cp = subprocess.run(

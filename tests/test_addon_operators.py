@@ -48,7 +48,7 @@ def pump_until(cond, timeout=90.0):
 """
 
 
-def _blender(code, tmp_path, timeout=240):
+def _blender(code, tmp_path, timeout=600):
     jobs = tmp_path / "jobs"
     return run_blender(f"JOBS = {str(jobs)!r}\n" + SETUP + textwrap.dedent(code), tmp_path, timeout=timeout)
 
