@@ -184,15 +184,7 @@ class WorkerProcess:
 
     def messages(self, max_items: int = 10000) -> list[dict]:
         """Messages that arrived since the last call (done/error/cancelled are kept in ``final``)."""
-        out = []
-        while len(out) < max_items:
-            try:
-                msg = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if msg.get("type") in ("done", "error", "cancelled"):
-                self.final = msg
-            out.append(msg)
+        out, self.final = _drain(self._queue, max_items, self.final)
         self._escalate()
         return out
 
@@ -528,15 +520,7 @@ class ResidentRequest:
         return died and (self.proc is not self.server.proc or self.server.readers_done()) and self._queue.empty()
 
     def messages(self, max_items: int = 10000) -> list[dict]:
-        out = []
-        while len(out) < max_items:
-            try:
-                msg = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if msg.get("type") in ("done", "error", "cancelled"):
-                self.final = msg
-            out.append(msg)
+        out, self.final = _drain(self._queue, max_items, self.final)
         self._escalate()
         return out
 
@@ -598,6 +582,21 @@ class ResidentRequest:
         return outcome_of(
             self.final, rc, self.cancel_requested_at is not None, self.cfg, self.stderr_tail(), self.log_path
         )
+
+
+def _drain(q: "queue.Queue", max_items: int, final: dict | None) -> tuple[list[dict], dict | None]:
+    """Up to ``max_items`` messages waiting in ``q``, and the last done/error/cancelled among them
+    (else ``final`` as it was): what both clients' ``messages`` return and keep."""
+    out = []
+    while len(out) < max_items:
+        try:
+            msg = q.get_nowait()
+        except queue.Empty:
+            break
+        if msg.get("type") in ("done", "error", "cancelled"):
+            final = msg
+        out.append(msg)
+    return out, final
 
 
 def _die_with_parent() -> None:

@@ -21,14 +21,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from robust_figure import tile  # noqa: E402
+from robust_figure import sheet_row, tile, write_sheet  # noqa: E402
 
 from meshrefine_core.cli.bench.refine import decimate_coarse, load_ground_truth, surface_metrics  # noqa: E402
 from meshrefine_core.job.cameras import CameraRig  # noqa: E402
-from meshrefine_core.job.png import write_png  # noqa: E402
 from meshrefine_core.mesh.region import box_weights  # noqa: E402
 from meshrefine_core.refine import RefineParams, RefineTargets, refine_mesh, render_targets  # noqa: E402
-from meshrefine_core.refine.losses import foreground_box  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -60,14 +58,10 @@ def main(argv=None) -> int:
     renders = {k: render_targets(mv, mf, rig, 256, "cpu") for k, (mv, mf) in meshes.items()}
     rows = []
     for view in [int(x) for x in args.views.split(",")]:
-        r0, r1, c0, c1 = foreground_box(torch.stack([m[view] for _, m in renders.values()]), margin=6)
         cells = [tile(n[view], m[view], region_mask[view] > 0.5) for n, m in renders.values()]
-        rows.append(np.concatenate([c[r0:r1, c0:c1].repeat(2, 0).repeat(2, 1) for c in cells], 1))
-    width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+        rows.append(sheet_row(cells, [m[view] for _, m in renders.values()]))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_png(out, np.concatenate(rows, 0))
+    write_sheet(out, rows)
     print(f"wrote {out}: per view, coarse | region run | whole run | ground truth, the region outlined")
     return 0
 

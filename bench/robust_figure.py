@@ -40,6 +40,21 @@ def tile(normals: torch.Tensor, mask: torch.Tensor, outline: torch.Tensor) -> np
     return rgb
 
 
+def sheet_row(cells: list[np.ndarray], masks: list[torch.Tensor]) -> np.ndarray:
+    """The ``cells`` side by side, each cropped to where any of ``masks`` (H, W) covers (6 px margin)
+    and doubled."""
+    r0, r1, c0, c1 = foreground_box(torch.stack(masks), margin=6)
+    return np.concatenate([c[r0:r1, c0:c1].repeat(2, 0).repeat(2, 1) for c in cells], 1)
+
+
+def write_sheet(path: Path, rows: list[np.ndarray]) -> None:
+    """The rows one under another, padded white to the widest, written as a PNG at ``path``."""
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_png(path, np.concatenate(rows, 0))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mesh", nargs="?", default=str(ROOT / "meshrefine_core/data/meshes/cow.obj"))
@@ -71,15 +86,11 @@ def main(argv=None) -> int:
     rows = []
     for view in sorted({i for x in faults for i in x.views}):
         masks_v = [clean.masks[view], faulty.masks[view]] + [m[view] for _, m in renders.values()]
-        r0, r1, c0, c1 = foreground_box(torch.stack(masks_v), margin=6)
         cells = [tile(faulty.normals[view], faulty.masks[view], region[view])]
         cells += [tile(n[view], m[view], region[view]) for n, m in renders.values()]
-        rows.append(np.concatenate([c[r0:r1, c0:c1].repeat(2, 0).repeat(2, 1) for c in cells], 1))
-    width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+        rows.append(sheet_row(cells, masks_v))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_png(out, np.concatenate(rows, 0))
+    write_sheet(out, rows)
     print(f"wrote {out}: per faulty view, the faulty target | clean run | before | after")
     return 0
 
