@@ -80,6 +80,8 @@ class MESHREFINE_OT_run(bpy.types.Operator):
             if status == "error":
                 self.report({"ERROR"}, f"MeshRefine: {st.error}" + (f" ({st.hint})" if st.hint else ""))
                 return {"CANCELLED"}
+            for w in run.warnings:
+                self.report({"WARNING"}, f"MeshRefine: {w}")
             self.report({"INFO"}, f"MeshRefine: {status}" + (f", {st.result_object}" if st.result_object else ""))
             return {"FINISHED"} if status == "done" else {"CANCELLED"}
         if compat.timers_work() and not bpy.app.timers.is_registered(session.tick):

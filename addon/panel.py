@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import bpy
 
-from .results import distrusted_views, image_name
+from .results import distrusted_views, image_name, picture_fit, stage_records, stage_warnings
 
 
 class _Base:
@@ -84,6 +84,20 @@ def _status(layout, st) -> None:
         row.label(text=st.message or st.status, icon="CHECKMARK" if st.status == "done" else "INFO")
         if st.job_path:
             row.operator("meshrefine.open_job", text="", icon="FILE_FOLDER")
+    _job_notes(layout, st.job_path)
+
+
+def _job_notes(layout, job_root: str) -> None:
+    """The job's picture fit (image-guided stage 1: its IoU) and its stages' warnings, from job.json."""
+    fit = picture_fit(job_root)
+    warnings = stage_warnings(job_root, stage_records(job_root))
+    if fit is not None:
+        layout.label(text=f"Picture fit to the start view: IoU {fit['iou']:.2f}", icon="IMAGE_DATA")
+    if warnings:
+        box = layout.box()
+        box.alert = True
+        for w in warnings:
+            _wrapped(box, w, icon="ERROR")
 
 
 def _wrapped(layout, text: str, icon: str = "NONE", width: int = 42) -> None:

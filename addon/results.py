@@ -42,28 +42,63 @@ def image_name(base: str, kind: str) -> str:
     return f"MR {base} {kind}"
 
 
-_DISTRUSTED: dict = {}  # job.json path -> (mtime, views): the panel redraws often
+_STAGES: dict = {}  # job.json path -> (mtime, size, its "stages" record): the panel redraws often
+
+
+def stage_records(job_root: str) -> dict:
+    """``job.json``'s ``stages`` record ({} without a readable job.json): the add-on's one reader of the
+    stages' info for the panel and the reports (cached by mtime and size). No bpy: testable anywhere."""
+    path = os.path.join(job_root, folder.JOB_FILE) if job_root else ""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return {}
+    key = (st.st_mtime_ns, st.st_size)
+    hit = _STAGES.get(path)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    try:
+        with open(path, encoding="utf-8") as fh:
+            stages = json.load(fh).get("stages") or {}
+        if not isinstance(stages, dict):
+            stages = {}
+    except (OSError, ValueError, AttributeError):
+        stages = {}
+    _STAGES[path] = (key, stages)
+    return stages
+
+
+def stage_info(job_root: str, stage: str) -> dict:
+    """``stages.<stage>.info`` of the job ({} if none)."""
+    rec = stage_records(job_root).get(stage)
+    info = rec.get("info") if isinstance(rec, dict) else None
+    return info if isinstance(info, dict) else {}
 
 
 def distrusted_views(job_root: str) -> list[str]:
     """The views the masks stage distrusted (``job.json`` stages.masks.info.distrusted, view names),
-    [] if none, no such record, or no readable job.json. No bpy: testable anywhere."""
-    path = os.path.join(job_root, folder.JOB_FILE) if job_root else ""
-    try:
-        mtime = os.path.getmtime(path)
-    except OSError:
-        return []
-    hit = _DISTRUSTED.get(path)
-    if hit is not None and hit[0] == mtime:
-        return list(hit[1])
-    try:
-        with open(path, encoding="utf-8") as fh:
-            info = ((json.load(fh).get("stages") or {}).get("masks") or {}).get("info") or {}
-        views = [str(v) for v in info.get("distrusted") or [] if isinstance(v, str)]
-    except (OSError, ValueError, AttributeError):
-        views = []
-    _DISTRUSTED[path] = (mtime, views)
-    return list(views)
+    [] if none, no such record, or no readable job.json."""
+    return [str(v) for v in stage_info(job_root, "masks").get("distrusted") or [] if isinstance(v, str)]
+
+
+def stage_warnings(job_root: str, stages) -> list[str]:
+    """The warnings (``stages.<stage>.info.warnings``) of ``stages``, in order, "WARNING: " dropped."""
+    out = []
+    for stage in stages:
+        for w in stage_info(job_root, stage).get("warnings") or []:
+            if isinstance(w, str) and w.strip():
+                out.append(w.removeprefix("WARNING:").strip())
+    return out
+
+
+def picture_fit(job_root: str) -> dict | None:
+    """The image-guided stage 1's fit of the user's picture (``stages.single.info.fit``, with its
+    ``iou``), or None when the job's single view was generated or not made yet."""
+    info = stage_info(job_root, "single")
+    fit = info.get("fit")
+    if info.get("source") != "image" or not isinstance(fit, dict) or not isinstance(fit.get("iou"), (int, float)):
+        return None
+    return fit
 
 
 # --------------------------------------------------------------------------- images

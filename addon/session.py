@@ -214,6 +214,7 @@ class Session:
         self.log: list[str] = []
         self.stage_results: dict[str, str] = {}
         self.models: dict = {}  # the done line's report of the worker's model cache (job/worker.py)
+        self.warnings: list[str] = []  # the run's stages' warnings in job.json (e.g. a picture that fits badly)
         self.started_at = 0.0
 
     def start(self) -> None:
@@ -324,6 +325,11 @@ class Session:
             )
             st.progress = 1.0 if status == "done" else st.progress
             compat.set_status_text(None)
+            self.warnings = results.stage_warnings(self.spec.job_root, self.spec.stages)
+            if self.warnings:
+                st.message += f" ({len(self.warnings)} warning{'s' if len(self.warnings) > 1 else ''}: see below)"
+                for w in self.warnings:
+                    print(f"MeshRefine: warning: {w}")
         compat.tag_redraw_all()
 
     def _cleanup_preview(self) -> None:

@@ -100,8 +100,9 @@ def blender_env(tmp_path: Path, extra: dict | None = None) -> dict:
     return env
 
 
-def run_blender(code: str, tmp_path: Path, timeout: float = 600, extra_env: dict | None = None):
-    """Run ``code`` in a fresh Blender; returns the value of its last ``emit(...)``."""
+def run_blender(code: str, tmp_path: Path, timeout: float = 600, extra_env: dict | None = None, output: bool = False):
+    """Run ``code`` in a fresh Blender; returns the value of its last ``emit(...)`` (with ``output``:
+    that and the subprocess's stdout + stderr, e.g. Blender's printed operator reports)."""
     script = PRELUDE.format(root=str(ROOT), tests=str(TESTS), mark=MARK) + textwrap.dedent(code)
     cp = subprocess.run(
         [sys.executable, "-c", script],
@@ -115,7 +116,8 @@ def run_blender(code: str, tmp_path: Path, timeout: float = 600, extra_env: dict
     if cp.returncode != 0 or not results:
         tail = "\n".join((cp.stdout + "\n" + cp.stderr).splitlines()[-60:])
         raise AssertionError(f"Blender subprocess failed (exit {cp.returncode}):\n{tail}")
-    return json.loads(results[-1])
+    value = json.loads(results[-1])
+    return (value, cp.stdout + "\n" + cp.stderr) if output else value
 
 
 # --------------------------------------------------------------------------- inside Blender

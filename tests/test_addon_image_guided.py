@@ -1,5 +1,6 @@
 """Image-guided stage 1 from the panel (real Blender, tiny models): a generated Blender image as the
-Picture is saved into the job folder, replaces stage 1, and 'Run all' ends in a new object."""
+Picture is saved into the job folder and replaces stage 1; the panel shows the fit's IoU, a picture of
+another object gives the low-IoU warning (alert row, operator report), and 'Run all' ends in a new object."""
 
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     import numpy as np
     prefs = bh.enable_repo_addon()
     from addon import panel, session, selection, job as J
+    from meshrefine_core.job.images import read_depth_png
     prefs.models_dir = {str(tiny_models)!r}
     prefs.device = "cpu"
     settings = bpy.context.scene.meshrefine
@@ -34,36 +36,75 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     settings.prompt = ""  # a picture needs no prompt
     settings.iterations = 3
     names = bh.add_primitive_assembly()
-    # a generated (never saved) image: a dark ellipse on a transparent background
-    img = bpy.data.images.new("Concept", 200, 260, alpha=True)
-    yy, xx = np.mgrid[0:260, 0:200]
-    inside = (((xx - 100) / 60.0) ** 2 + ((yy - 130) / 110.0) ** 2 <= 1).astype(np.float32)
-    px = np.zeros((260, 200, 4), np.float32)
-    px[..., 0], px[..., 1], px[..., 2], px[..., 3] = 0.4, 0.3, 0.2, inside
-    img.pixels.foreach_set(px.ravel())
-    settings.guide_image = img
-    class Self: pass
-    me = Self(); me.layout = bh.RecordingLayout()
-    panel.VIEW3D_PT_meshrefine_controls.draw(me, bpy.context)
-    out = {{"drawn": [str(e["args"]) for e in me.layout.calls("prop")]}}
+    state = bpy.context.window_manager.meshrefine_state
+
+    def picture(name, inside):  # a generated (never saved) image: a dark object on a transparent background
+        h, w = inside.shape
+        img = bpy.data.images.new(name, w, h, alpha=True)
+        px = np.zeros((h, w, 4), np.float32)
+        px[..., 0], px[..., 1], px[..., 2], px[..., 3] = 0.4, 0.3, 0.2, inside
+        img.pixels.foreach_set(px[::-1].ravel())  # Blender's row 0 is the bottom
+        return img
+
+    def drawn():  # the main panel's labels: (text, in an alert layout)
+        class Self: pass
+        me = Self(); me.layout = bh.RecordingLayout()
+        panel.VIEW3D_PT_meshrefine.draw(me, bpy.context)
+        return [(e["args"].get("text", ""), any(a.get("alert") for a in e["within"])) for e in me.layout.calls("label")]
+
+    def press(step):
+        try:
+            r = sorted(bpy.ops.meshrefine.run(step=step, mode="SYNC"))
+        except RuntimeError as e:
+            r = str(e)
+        return {{"result": r, "status": state.status, "error": state.error, "message": state.message,
+                 "warnings": list(session.ACTIVE.warnings) if session.ACTIVE else None, "drawn": drawn()}}
+
     c = selection.collect(bpy.context)
     J.prepare_job_from_arrays(session.job_root_for(settings, c.base_name), c.vertices, c.faces,
                               {{"multiview": {{"steps": 2}}}}, 0.0)
-    state = bpy.context.window_manager.meshrefine_state
-    try:
-        r = sorted(bpy.ops.meshrefine.run(step="ALL", mode="SYNC"))
-    except RuntimeError as e:
-        r = str(e)
-    out["run"] = {{"result": r, "status": state.status, "error": state.error}}
+    out = {{"idle": drawn()}}
+    bar = np.zeros((300, 400), np.float32)
+    bar[135:165, 10:390] = 1.0  # another object: a long thin bar, nothing like the snowman from the front
+    settings.guide_image = picture("Bar", bar)
+    me = type("Self", (), {{}})(); me.layout = bh.RecordingLayout()
+    panel.VIEW3D_PT_meshrefine_controls.draw(me, bpy.context)
+    out["controls"] = [str(e["args"]) for e in me.layout.calls("prop")]
+    out["bar"] = press("PREVIEW")
+    # the snowman's own start-view silhouette (Blender's render of it), cropped and padded off-centre
+    sil = read_depth_png(state.job_path + "/render/depth_start.png") > 0
+    ys, xs = np.nonzero(sil)
+    crop = sil[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1].astype(np.float32)
+    own = np.pad(crop, ((30, 70), (60, 20)))
+    img = picture("Concept", own)
+    settings.guide_image = img
+    out["own_size"] = [own.shape[1], own.shape[0]]
+    out["run"] = press("ALL")
     out["job"] = state.job_path
     out["result"] = state.result_object
     out["objects"] = sorted(o.name for o in bpy.data.objects)
     out["picture"] = img.filepath  # the user's image is not repointed at the saved copy
     emit(out)
     """
-    res = run_blender(textwrap.dedent(code), tmp_path, timeout=600)
-    assert any("guide_image" in d for d in res["drawn"]), res["drawn"]
-    assert res["run"]["result"] == ["FINISHED"] and res["run"]["status"] == "done", res["run"]
+    res, output = run_blender(textwrap.dedent(code), tmp_path, timeout=600, output=True)
+    assert any("guide_image" in d for d in res["controls"]), res["controls"]
+    assert not any("IoU" in t for t, _ in res["idle"])  # no job yet: no fit shown
+    # a picture of another object: the stage runs, the add-on warns (alert row, report, message)
+    bar = res["bar"]
+    assert bar["result"] == ["FINISHED"] and bar["status"] == "done", bar
+    assert len(bar["warnings"]) == 1 and "IoU" in bar["warnings"][0], bar
+    assert "1 warning" in bar["message"]
+    assert "Warning: MeshRefine: the picture fits the coarse mesh's start-view silhouette with IoU" in output
+    alert_text = " ".join(t for t, alert in bar["drawn"] if alert)
+    assert alert_text.startswith("the picture fits the coarse mesh's start-view silhouette with IoU"), bar["drawn"]
+    assert "does not show this shape" in alert_text
+    ious = [float(t.rsplit(" ", 1)[1]) for t, _ in bar["drawn"] if t.startswith("Picture fit to the start view: IoU")]
+    assert len(ious) == 1 and ious[0] < 0.7, bar["drawn"]
+    # the snowman's own silhouette: a good fit, no warning; Run all ends in a new object
+    run = res["run"]
+    assert run["result"] == ["FINISHED"] and run["status"] == "done", run
+    assert run["warnings"] == [] and "warning" not in run["message"]
+    assert not any(alert for _, alert in run["drawn"]), run["drawn"]
     assert res["result"] and res["result"] in res["objects"] and len(res["objects"]) == 4  # Body, Head, Nose + result
     assert res["picture"] == ""
     job = Path(res["job"])
@@ -71,7 +112,9 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     saved = job / "guide_image.png"
     assert saved.is_file() and data["params"]["single"]["image"] == str(saved)
     info = data["stages"]["single"]["info"]
-    assert info["source"] == "image" and info["cutout"] == "alpha" and info["picture_size"] == [200, 260]
-    assert 0 < info["fit"]["iou"] <= 1 and isinstance(info["warnings"], list)
+    assert info["source"] == "image" and info["cutout"] == "alpha" and info["picture_size"] == res["own_size"]
+    assert info["fit"]["iou"] > 0.9 and info["warnings"] == []
+    shown = [t for t, _ in run["drawn"] if t.startswith("Picture fit to the start view: IoU")]
+    assert shown == [f"Picture fit to the start view: IoU {info['fit']['iou']:.2f}"]  # the job's own figure
     assert data["stages"]["refine"]["status"] == "done"
     assert (job / "single" / "image.png").is_file() and (job / "single" / "mask.png").is_file()
