@@ -159,7 +159,8 @@ class VIEW3D_PT_meshrefine_images(_Base, bpy.types.Panel):
             _wrapped(box, f"Masks distrusted: {', '.join(v.replace('_', ' ') for v in distrusted)}", icon="ERROR")
         img = bpy.data.images.get(image_name(st.base_name, s.preview))
         if img is None:
-            layout.label(text="Not made yet: run its stage", icon="INFO")
+            made_by = "Views with a Region" if s.preview == "targets" else "its stage"
+            layout.label(text=f"Not made yet: run {made_by}", icon="INFO")
             return
         if s.preview == "consistency":  # the masks stage's cross-view check
             layout.label(text="Red: no other view explains it; blue: missing")

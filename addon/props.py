@@ -24,6 +24,12 @@ PREVIEW_ITEMS = [
         "what the other views and the coarse mesh show, a red frame on a distrusted view",
     ),
     ("coarse", "Coarse", "The six normal renders of the coarse mesh"),
+    (
+        "targets",
+        "Targets",
+        "With a region: the six normal views stage 3 fits, generated inside the region's projection and "
+        "the coarse mesh's own outside, blended over the band",
+    ),
 ]
 
 

@@ -28,6 +28,9 @@ IMAGE_FILES = {
     "masks": ([f"multiview/{folder.view_file('mask', i)}" for i in range(cameras.N_VIEWS)], True),
     # the masks stage's cross-view check: mask grey, unexplained red, missing blue, distrusted framed red
     "consistency": ([f"multiview/{folder.view_file('consistency', i)}" for i in range(cameras.N_VIEWS)], True),
+    # with a region: what stage 3 fits, generated normals inside the region's projection, the coarse
+    # mesh's own outside (the masks stage's composites; alpha = target_mask)
+    "targets": ([f"multiview/{folder.view_file('target_normal', i)}" for i in range(cameras.N_VIEWS)], True),
 }
 #: stage → image kinds it produces
 STAGE_IMAGES = {
@@ -36,6 +39,8 @@ STAGE_IMAGES = {
     "multiview": ["normals", "rgb"],
     "masks": ["masks", "consistency"],
 }
+#: stage → image kinds it writes in some jobs only (the region's targets): the image goes when its files do
+OPTIONAL_STAGE_IMAGES = {"masks": ["targets"]}
 
 
 def image_name(base: str, kind: str) -> str:
@@ -151,10 +156,14 @@ def sheet_image(name: str, paths: list[str], cols: int = 3):
 def load_stage_images(job_root: str, base: str, stage: str) -> list[str]:
     """Image datablocks for a finished stage; returns their names (missing files are skipped)."""
     names = []
-    for kind in STAGE_IMAGES.get(stage, []):
+    optional = OPTIONAL_STAGE_IMAGES.get(stage, [])
+    for kind in STAGE_IMAGES.get(stage, []) + optional:
         files, sheet = IMAGE_FILES[kind]
         paths = [os.path.join(job_root, f) for f in files]
         if not all(os.path.isfile(p) for p in paths):
+            old = bpy.data.images.get(image_name(base, kind)) if kind in optional else None
+            if old is not None:  # e.g. the region's targets after a run without a region: not stale ones
+                bpy.data.images.remove(old)
             continue
         name = image_name(base, kind)
         img = sheet_image(name, paths) if sheet else load_image(name, paths[0])
