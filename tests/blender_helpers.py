@@ -120,6 +120,22 @@ def run_blender(code: str, tmp_path: Path, timeout: float = 600, extra_env: dict
     return (value, cp.stdout + "\n" + cp.stderr) if output else value
 
 
+def tiny_models_fixture(*names: str):
+    """A module-scoped pytest fixture: a models folder holding the tiny ``names`` (testing/tiny_sd.py),
+    e.g. ``tiny_models = tiny_models_fixture("wonder3d")`` in a test module."""
+    import pytest
+
+    @pytest.fixture(scope="module")
+    def tiny_models(tmp_path_factory):
+        from meshrefine_core.testing import tiny_sd
+
+        root = tmp_path_factory.mktemp("models")
+        tiny_sd.build_tiny_models(root, list(names))
+        return root
+
+    return tiny_models
+
+
 # --------------------------------------------------------------------------- inside Blender
 def enable_repo_addon():
     """Enable ``addon/`` of this checkout through Blender's add-on system (preferences work)."""
@@ -132,6 +148,58 @@ def enable_repo_addon():
     addon_utils.enable("addon", default_set=True, handle_error=fail)
     assert "addon" in bpy.context.preferences.addons
     return bpy.context.preferences.addons["addon"].preferences
+
+
+def start_addon(models_dir, job_dir, prompt: str = "", job_params: dict | None = None):
+    """The tiny-model tests' set-up: enable the add-on with ``models_dir`` on the CPU, jobs in ``job_dir``,
+    the prompt, and the primitive assembly selected; with ``job_params`` (e.g. few denoising steps,
+    parameters the panel does not show) the selection's job is prepared with them first.
+    Returns (preferences, scene settings, object names)."""
+    import bpy
+
+    prefs = enable_repo_addon()
+    prefs.models_dir = str(models_dir)
+    prefs.device = "cpu"
+    settings = bpy.context.scene.meshrefine
+    settings.job_dir = str(job_dir)
+    settings.prompt = prompt
+    names = add_primitive_assembly()
+    if job_params:
+        from addon import job, selection, session
+
+        c = selection.collect(bpy.context)
+        root = session.job_root_for(settings, c.base_name)
+        job.prepare_job_from_arrays(root, c.vertices, c.faces, job_params, 0.0)
+    return prefs, settings, names
+
+
+def press(step: str = "ALL", **kw) -> dict:
+    """Press a panel button blocking (``meshrefine.run``, mode SYNC): the operator's result (or the
+    error it raised) and the panel state after it."""
+    import bpy
+
+    state = bpy.context.window_manager.meshrefine_state
+    try:
+        result = sorted(bpy.ops.meshrefine.run(step=step, mode="SYNC", **kw))
+    except RuntimeError as e:
+        result = str(e)
+    return {
+        "result": result,
+        "status": state.status,
+        "error": state.error,
+        "message": state.message,
+        "job": state.job_path,
+    }
+
+
+def draw_panel(panel_cls) -> "RecordingLayout":
+    """Draw ``panel_cls`` (e.g. addon.panel.VIEW3D_PT_meshrefine) into a :class:`RecordingLayout`."""
+    import bpy
+
+    me = type("Panel", (), {})()
+    me.layout = RecordingLayout()
+    panel_cls.draw(me, bpy.context)
+    return me.layout
 
 
 def install_extension(zip_path: str, repo_dir: str, module: str = "mrtest"):

@@ -5,37 +5,25 @@ another object gives the low-IoU warning (alert row, operator report), and 'Run 
 from __future__ import annotations
 
 import json
-import textwrap
 from pathlib import Path
 
 import pytest
-from blender_helpers import run_blender
+from blender_helpers import run_blender, tiny_models_fixture
 
 pytestmark = [pytest.mark.blender, pytest.mark.slow]
 
-
-@pytest.fixture(scope="module")
-def tiny_models(tmp_path_factory):
-    from meshrefine_core.testing import tiny_sd
-
-    root = tmp_path_factory.mktemp("models")
-    tiny_sd.build_tiny_models(root, ["wonder3d"])  # no SD 1.5: a pictured stage 1 needs none
-    return root
+tiny_models = tiny_models_fixture("wonder3d")  # no SD 1.5: a pictured stage 1 needs none
 
 
 def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     code = f"""
     import numpy as np
-    prefs = bh.enable_repo_addon()
-    from addon import panel, session, selection, job as J
+    from addon import panel, session
     from meshrefine_core.job.images import read_depth_png
-    prefs.models_dir = {str(tiny_models)!r}
-    prefs.device = "cpu"
-    settings = bpy.context.scene.meshrefine
-    settings.job_dir = {str(tmp_path / "jobs")!r}
-    settings.prompt = ""  # a picture needs no prompt
+    # no prompt: a picture needs none
+    prefs, settings, names = bh.start_addon({str(tiny_models)!r}, {str(tmp_path / "jobs")!r}, "",
+                                            {{"multiview": {{"steps": 2}}}})
     settings.iterations = 3
-    names = bh.add_primitive_assembly()
     state = bpy.context.window_manager.meshrefine_state
 
     def picture(name, inside):  # a generated (never saved) image: a dark object on a transparent background
@@ -47,29 +35,17 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
         return img
 
     def drawn():  # the main panel's labels: (text, in an alert layout)
-        class Self: pass
-        me = Self(); me.layout = bh.RecordingLayout()
-        panel.VIEW3D_PT_meshrefine.draw(me, bpy.context)
-        return [(e["args"].get("text", ""), any(a.get("alert") for a in e["within"])) for e in me.layout.calls("label")]
+        labels = bh.draw_panel(panel.VIEW3D_PT_meshrefine).calls("label")
+        return [(e["args"].get("text", ""), any(a.get("alert") for a in e["within"])) for e in labels]
 
     def press(step):
-        try:
-            r = sorted(bpy.ops.meshrefine.run(step=step, mode="SYNC"))
-        except RuntimeError as e:
-            r = str(e)
-        return {{"result": r, "status": state.status, "error": state.error, "message": state.message,
-                 "warnings": list(session.ACTIVE.warnings) if session.ACTIVE else None, "drawn": drawn()}}
+        return dict(bh.press(step), warnings=list(session.ACTIVE.warnings) if session.ACTIVE else None, drawn=drawn())
 
-    c = selection.collect(bpy.context)
-    J.prepare_job_from_arrays(session.job_root_for(settings, c.base_name), c.vertices, c.faces,
-                              {{"multiview": {{"steps": 2}}}}, 0.0)
     out = {{"idle": drawn()}}
     bar = np.zeros((300, 400), np.float32)
     bar[135:165, 10:390] = 1.0  # another object: a long thin bar, nothing like the snowman from the front
     settings.guide_image = picture("Bar", bar)
-    me = type("Self", (), {{}})(); me.layout = bh.RecordingLayout()
-    panel.VIEW3D_PT_meshrefine_controls.draw(me, bpy.context)
-    out["controls"] = [str(e["args"]) for e in me.layout.calls("prop")]
+    out["controls"] = [str(e["args"]) for e in bh.draw_panel(panel.VIEW3D_PT_meshrefine_controls).calls("prop")]
     out["bar"] = press("PREVIEW")
     # the snowman's own start-view silhouette (Blender's render of it), cropped and padded off-centre
     sil = read_depth_png(state.job_path + "/render/depth_start.png") > 0
@@ -80,13 +56,12 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     settings.guide_image = img
     out["own_size"] = [own.shape[1], own.shape[0]]
     out["run"] = press("ALL")
-    out["job"] = state.job_path
     out["result"] = state.result_object
     out["objects"] = sorted(o.name for o in bpy.data.objects)
     out["picture"] = img.filepath  # the user's image is not repointed at the saved copy
     emit(out)
     """
-    res, output = run_blender(textwrap.dedent(code), tmp_path, timeout=600, output=True)
+    res, output = run_blender(code, tmp_path, timeout=600, output=True)
     assert any("guide_image" in d for d in res["controls"]), res["controls"]
     assert not any("IoU" in t for t, _ in res["idle"])  # no job yet: no fit shown
     # a picture of another object: the stage runs, the add-on warns (alert row, report, message)
@@ -107,7 +82,7 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     assert not any(alert for _, alert in run["drawn"]), run["drawn"]
     assert res["result"] and res["result"] in res["objects"] and len(res["objects"]) == 4  # Body, Head, Nose + result
     assert res["picture"] == ""
-    job = Path(res["job"])
+    job = Path(run["job"])
     data = json.loads((job / "job.json").read_text())
     saved = job / "guide_image.png"
     assert saved.is_file() and data["params"]["single"]["image"] == str(saved)

@@ -3,52 +3,29 @@ worker process and its loaded models (tiny random models; the real loading path)
 
 from __future__ import annotations
 
-import textwrap
-
 import pytest
-from blender_helpers import run_blender
+from blender_helpers import run_blender, tiny_models_fixture
 
 pytestmark = [pytest.mark.blender, pytest.mark.slow]
 
-
-@pytest.fixture(scope="module")
-def tiny_models(tmp_path_factory):
-    from meshrefine_core.testing import tiny_sd
-
-    root = tmp_path_factory.mktemp("models")
-    tiny_sd.build_tiny_models(root, ["sd15", "controlnet-depth", "sam"])
-    return root
+tiny_models = tiny_models_fixture("sd15", "controlnet-depth", "sam")
 
 
 def test_preview_twice_reuses_the_worker_and_its_models(tiny_models, tmp_path):
     code = f"""
     import time
-    prefs = bh.enable_repo_addon()
-    from addon import session, selection, job as J
-    prefs.models_dir = {str(tiny_models)!r}
-    prefs.device = "cpu"
+    from addon import session
+    prefs, settings, names = bh.start_addon({str(tiny_models)!r}, {str(tmp_path / "jobs")!r}, "a snowman",
+                                            {{"single": {{"steps": 2, "resolution": 64}}}})
     out = {{"mode": prefs.worker_mode}}
-    settings = bpy.context.scene.meshrefine
-    settings.job_dir = {str(tmp_path / "jobs")!r}
-    settings.prompt = "a snowman"
-    settings.seed = 7
-    state = bpy.context.window_manager.meshrefine_state
-    bh.add_primitive_assembly()
-    c = selection.collect(bpy.context)
-    J.prepare_job_from_arrays(session.job_root_for(settings, c.base_name), c.vertices, c.faces,
-                              {{"single": {{"steps": 2, "resolution": 64}}}}, 0.0)
     runs = []
     for seed in (7, 8):  # a new seed: the second press runs the stage again (not skipped as up to date)
         settings.seed = seed
         t0 = time.monotonic()
-        try:
-            r = sorted(bpy.ops.meshrefine.run(step="PREVIEW", mode="SYNC"))
-        except RuntimeError as e:
-            r = str(e)
-        runs.append({{"result": r, "status": state.status, "error": state.error,
-                      "seconds": time.monotonic() - t0, "stages": session.ACTIVE.stage_results,
-                      "models": session.ACTIVE.models, "pid": session.ACTIVE.worker.pid,
-                      "starts": session.RESIDENT.starts}})
+        run = bh.press("PREVIEW")
+        run.update(seconds=time.monotonic() - t0, stages=session.ACTIVE.stage_results, models=session.ACTIVE.models,
+                   pid=session.ACTIVE.worker.pid, starts=session.RESIDENT.starts)
+        runs.append(run)
     out["runs"] = runs
     proc = session.RESIDENT.proc
     out["alive_between"] = proc.poll() is None
@@ -57,7 +34,7 @@ def test_preview_twice_reuses_the_worker_and_its_models(tiny_models, tmp_path):
     out["resident_after"] = session.RESIDENT is None
     emit(out)
     """
-    res = run_blender(textwrap.dedent(code), tmp_path, timeout=400)
+    res = run_blender(code, tmp_path, timeout=400)
     first, second = res["runs"]
     assert res["mode"] == "RESIDENT"
     for run in (first, second):
