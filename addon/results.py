@@ -47,18 +47,19 @@ def image_name(base: str, kind: str) -> str:
     return f"MR {base} {kind}"
 
 
-_STAGES: dict = {}  # job.json path -> (mtime, size, its "stages" record): the panel redraws often
+_STAGES: dict = {}  # job.json path -> ((inode, mtime, size), its "stages" record): the panel redraws often
 
 
 def stage_records(job_root: str) -> dict:
     """``job.json``'s ``stages`` record ({} without a readable job.json): the add-on's one reader of the
-    stages' info for the panel and the reports (cached by mtime and size). No bpy: testable anywhere."""
+    stages' info for the panel and the reports (cached by inode, mtime and size: the core replaces
+    job.json atomically: a write's inode differs from the file's it replaces). No bpy: testable anywhere."""
     path = os.path.join(job_root, folder.JOB_FILE) if job_root else ""
     try:
         st = os.stat(path)
     except OSError:
         return {}
-    key = (st.st_mtime_ns, st.st_size)
+    key = (st.st_ino, st.st_mtime_ns, st.st_size)
     hit = _STAGES.get(path)
     if hit is not None and hit[0] == key:
         return hit[1]

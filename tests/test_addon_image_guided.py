@@ -93,3 +93,38 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     assert shown == [f"Picture fit to the start view: IoU {info['fit']['iou']:.2f}"]  # the job's own figure
     assert data["stages"]["refine"]["status"] == "done"
     assert (job / "single" / "image.png").is_file() and (job / "single" / "mask.png").is_file()
+
+
+def test_the_panels_reading_of_the_fit_and_warnings(tmp_path):
+    """results.stage_records / picture_fit / stage_warnings on job.json files: rewritten, generated, broken."""
+    job = tmp_path / "job"
+    job.mkdir()
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "job.json").write_text("{not json")
+    (tmp_path / "odd").mkdir()
+    (tmp_path / "odd" / "job.json").write_text('{"stages": [1, 2]}')
+    code = f"""
+    import json, os
+    from addon import results
+    job = {str(job)!r}
+    def write(stages):  # as the core writes it: a new file replaces the old one
+        with open(os.path.join(job, "job.tmp"), "w") as fh:
+            json.dump({{"stages": stages}}, fh)
+        os.replace(os.path.join(job, "job.tmp"), os.path.join(job, "job.json"))
+    def read():
+        return [results.picture_fit(job), results.stage_warnings(job, ["single", "masks"])]
+    out = {{}}
+    write({{"single": {{"info": {{"source": "image", "fit": {{"iou": 0.31}}, "warnings": ["WARNING: bad fit"]}}}}}})
+    out["image"] = read()
+    write({{"single": {{"info": {{"source": "image", "fit": {{"iou": 0.93}}, "warnings": ["WARNING: bad fix"]}}}}}})
+    out["rewritten"] = read()  # a rewritten job.json (same size, maybe the same mtime) is read again
+    write({{"single": {{"info": {{"source": "generated"}}}}, "masks": {{"info": {{"warnings": ["w2", 3, " "]}}}}}})
+    out["generated"] = read()
+    out["broken"] = [results.picture_fit(p) for p in ({str(tmp_path / "bad")!r}, {str(tmp_path / "odd")!r}, "", "/nowhere")]
+    emit(out)
+    """
+    res = run_blender(code, tmp_path)
+    assert res["image"] == [{"iou": 0.31}, ["bad fit"]]
+    assert res["rewritten"] == [{"iou": 0.93}, ["bad fix"]]
+    assert res["generated"] == [None, ["w2"]]
+    assert res["broken"] == [None, None, None, None]
