@@ -214,8 +214,23 @@ class MESHREFINE_OT_clear_error(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class MESHREFINE_OT_report(bpy.types.Operator):
+    """Report a finished background run's warning (Blender shows it in the status bar and the Info log)"""
+
+    bl_idname = "meshrefine.report"
+    bl_label = "MeshRefine report"
+    bl_options = {"INTERNAL"}
+
+    message: StringProperty(name="Message", default="")
+
+    def execute(self, context):
+        self.report({"WARNING"}, self.message)
+        return {"FINISHED"}
+
+
 CLASSES = (
     MESHREFINE_OT_run,
+    MESHREFINE_OT_report,
     MESHREFINE_OT_cancel,
     MESHREFINE_OT_new_seed,
     MESHREFINE_OT_decimate_copy,

@@ -382,10 +382,24 @@ def refine_result_hash(job_root: str) -> str:
 
 
 def tick() -> float | None:
-    """bpy.app.timers callback: pump the active session; stop when it is done."""
+    """bpy.app.timers callback: pump the active session; stop when it is done (reporting its warnings:
+    a blocking run's operator reports them itself)."""
     if ACTIVE is None or not ACTIVE.running:
         return None
-    return 0.1 if ACTIVE.pump() else None
+    if ACTIVE.pump():
+        return 0.1
+    report_warnings(ACTIVE.warnings)
+    return None
+
+
+def report_warnings(warnings: list[str]) -> None:
+    """Each warning as a WARNING report (status bar, Info log) from a context without an operator."""
+    for w in warnings:
+        try:
+            with compat.window_context():
+                bpy.ops.meshrefine.report(message=f"MeshRefine: {w}")
+        except (RuntimeError, AttributeError):  # unregistered meanwhile: the panel still shows it
+            pass
 
 
 def cancel_active() -> bool:

@@ -174,13 +174,13 @@ def start_addon(models_dir, job_dir, prompt: str = "", job_params: dict | None =
 
 
 def press(step: str = "ALL", **kw) -> dict:
-    """Press a panel button blocking (``meshrefine.run``, mode SYNC): the operator's result (or the
-    error it raised) and the panel state after it."""
+    """Press a panel button (``meshrefine.run``, blocking unless ``mode`` is given): the operator's
+    result (or the error it raised) and the panel state after it."""
     import bpy
 
     state = bpy.context.window_manager.meshrefine_state
     try:
-        result = sorted(bpy.ops.meshrefine.run(step=step, mode="SYNC", **kw))
+        result = sorted(bpy.ops.meshrefine.run(step=step, **{"mode": "SYNC", **kw}))
     except RuntimeError as e:
         result = str(e)
     return {

@@ -47,6 +47,13 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     settings.guide_image = picture("Bar", bar)
     out["controls"] = [str(e["args"]) for e in bh.draw_panel(panel.VIEW3D_PT_meshrefine_controls).calls("prop")]
     out["bar"] = press("PREVIEW")
+    # again the panel's way (no wait; a timer pumps, here by hand): up to date, and the warning reported again
+    out["bar_async"] = bh.press("PREVIEW", mode="ASYNC")
+    import time
+    t0 = time.monotonic()
+    while session.tick() is not None and time.monotonic() - t0 < 120:
+        time.sleep(0.05)
+    out["bar_async"].update(status=state.status, stages=session.ACTIVE.stage_results)
     # the snowman's own start-view silhouette (Blender's render of it), cropped and padded off-centre
     sil = read_depth_png(state.job_path + "/render/depth_start.png") > 0
     ys, xs = np.nonzero(sil)
@@ -69,7 +76,10 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     assert bar["result"] == ["FINISHED"] and bar["status"] == "done", bar
     assert len(bar["warnings"]) == 1 and "IoU" in bar["warnings"][0], bar
     assert "1 warning" in bar["message"]
-    assert "Warning: MeshRefine: the picture fits the coarse mesh's start-view silhouette with IoU" in output
+    reported = "Warning: MeshRefine: the picture fits the coarse mesh's start-view silhouette with IoU"
+    assert output.count(reported) == 2, output[-3000:]  # the blocking press and the background one
+    again = res["bar_async"]
+    assert again["result"] == ["FINISHED"] and again["status"] == "done" and again["stages"] == {"single": "skipped"}
     alert_text = " ".join(t for t, alert in bar["drawn"] if alert)
     assert alert_text.startswith("the picture fits the coarse mesh's start-view silhouette with IoU"), bar["drawn"]
     assert "does not show this shape" in alert_text
