@@ -52,8 +52,8 @@ _STAGES: dict = {}  # job.json path -> ((inode, mtime, size), its "stages" recor
 
 def stage_records(job_root: str) -> dict:
     """``job.json``'s ``stages`` record ({} without a readable job.json): the add-on's one reader of the
-    stages' info for the panel and the reports (cached by inode, mtime and size: the core replaces
-    job.json atomically: a write's inode differs from the file's it replaces). No bpy: testable anywhere."""
+    stages' info for the panel and the reports, cached by inode, mtime and size (the core replaces
+    job.json atomically, so each write changes the inode). No bpy: testable anywhere."""
     path = os.path.join(job_root, folder.JOB_FILE) if job_root else ""
     try:
         st = os.stat(path)
