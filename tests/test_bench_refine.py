@@ -42,6 +42,11 @@ def test_bad_meshes_are_failed_rows_and_the_good_one_runs(meshes, tmp_path):
     assert garbage["error"] and garbage["path"] == str(meshes["garbage"]) and "refined" not in garbage
     assert good["error"] is None and good["iters"] == 3 and good["faces_in"] == 500
     assert 0 < good["refined"]["chamfer"] < 5 and good["refined"]["faces"] > 0
+    # what stage 3's robust options did: the masks' consistency per view, the normals' rotations, untangle
+    robust = good["robust"]
+    assert len(robust["consistency"]["extra"]) == len(robust["consistency"]["missing"]) == 6
+    assert [len(r) for r in robust["normal_rotation_deg"]] == [6, 6]  # at the start and at the switch
+    assert robust["self_intersections"] >= robust["after_untangle"] >= 0
     assert any(line.startswith("tiny            FAILED: the mesh has 80 faces") for line in lines)
     # the perturbation: kinds in application order, the seed, each fault's views and areas (no pixel masks)
     assert all(r["perturbed"] and r["perturb"]["kinds"] == ["warp", "mask-blob"] for r in rows)

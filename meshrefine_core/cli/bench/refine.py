@@ -188,6 +188,10 @@ def fault_test(faults, rig: CameraRig, grow_px: int = 3) -> Callable[[np.ndarray
     return near
 
 
+#: what stage 3's last log row says about its robust options (refine/optimize.py), copied into the row
+ROBUST_RECORD = ("consistency", "normal_rotation_deg", "registration", "self_intersections", "after_untangle")
+
+
 def bench_one(
     path: str | Path,
     iters: int = 2000,
@@ -260,6 +264,7 @@ def bench_one(
         "device": device,
         "threads": torch.get_num_threads(),
         "params": changed_params(p),
+        "robust": {k: rows[-1][k] for k in ROBUST_RECORD if k in rows[-1]},
     }
     if competitors:
         row["competitors"] = competition_record(
@@ -587,4 +592,5 @@ JSON_KEYS = (
     "params",
     "region",
     "competitors",
+    "robust",
 )
