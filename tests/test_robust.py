@@ -65,6 +65,24 @@ def test_consistency_flags_a_blob_and_a_dropped_part(case, seed):
     assert torch.equal(m, before)  # inputs unmodified
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_grow_finds_a_dropped_part_beyond_a_thinner_coarse_silhouette(case, seed):
+    rig = case["rig"]
+    thin = render_targets(*_ellipsoid(2, (0.4, 0.26, 0.22)), rig, RES)[1]  # the coarse mesh draws it thinner
+    out = P.perturb(case["normals"], case["masks"], "mask-drop", seed)
+    region = out.faults[0].regions
+    beyond = region & (thin <= 0.5) & R.dilate(thin > 0.5, 2)  # outside the coarse silhouette, within reach
+    assert int(beyond.sum()) > 30  # the case: part of what SAM dropped lies outside the coarse silhouette
+    args = (out.masks, case["mvp"], rig.ortho_scale, thin, 0, 1, 2)
+    plain, grown = R.mask_consistency(*args), R.mask_consistency(*args, grow_px=2)
+    assert not bool((plain.missing & beyond).any())  # without growing, only inside the coarse silhouette
+    assert float(grown.missing[beyond].float().mean()) > 0.5
+    assert int((grown.missing & region).sum()) > int((plain.missing & region).sum())
+    assert int((grown.missing & ~region).sum()) < 0.25 * int(region.sum())  # neighbours, not the background
+    clean = R.mask_consistency(case["masks"], case["mvp"], rig.ortho_scale, thin, 0, 1, 2, grow_px=2)
+    assert bool((clean.weights == 1).all())  # consistent masks: nothing is missing, grown or not
+
+
 def test_shares_name_the_faulty_view(case):
     out = P.perturb(case["normals"], case["masks"], "mask-blob", 0)
     (view,) = out.faults[0].views

@@ -138,7 +138,8 @@ for _s in [
         # (region.npy) the stage composites stage 3's targets from the coarse mesh's renders
         optional_inputs=["cameras.json", "region.npy", "coarse.ply", *_views("normal", "render")],
         param_keys=["models"],
-        version="2",  # 2: that record (refine/robust.py)
+        # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette
+        version="3",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -152,8 +153,9 @@ for _s in [
         optional_inputs=["region.npy", *_views("target_normal", "multiview"), *_views("target_mask", "multiview")],
         param_keys=["seed"],
         # 2: robust weights (consistency, silhouette band, normal alignment) on by default;
-        # 3: the final untangle runs up to 200 rounds, until no faces cross or it stalls
-        version="3",
+        # 3: the final untangle runs up to 200 rounds, until no faces cross or it stalls;
+        # 4: a missing mask part may reach past the coarse silhouette (refine.consistency_grow_px)
+        version="4",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

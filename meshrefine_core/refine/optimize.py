@@ -106,6 +106,7 @@ def static_weights(
             coarse,
             tolerance_px=round(p.consistency_tolerance_px * px),
             inset_px=max(1, round(p.consistency_inset_px * px)),
+            grow_px=round(p.consistency_grow_px * px),
         )
         weights = weights * c.weights
         extra, missing = c.shares(targets.masks)

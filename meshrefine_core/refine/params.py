@@ -68,6 +68,9 @@ class RefineParams(Params):
     #: ... within this many pixels (of a 256² view) of the hull / inside the outlines
     consistency_tolerance_px: int = bounded(1, 0, 64)
     consistency_inset_px: int = bounded(3, 0, 64)
+    #: ... and a missing part may reach this many pixels (of a 256² view) beyond the coarse
+    #: silhouette, inside the other views' hull (the coarse mesh draws limbs thinner than they are)
+    consistency_grow_px: int = bounded(3, 0, 64)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)
     sil_band_px: float = bounded(4.0, 0, 1000)

@@ -121,6 +121,7 @@ def mask_consistency(
     grid: int = 0,
     tolerance_px: int = 1,
     inset_px: int = 3,
+    grow_px: int = 0,
 ) -> Consistency:
     """Cross-view consistency of the six ``masks`` (6, H, W) seen by the rig's views ``mvp`` (6, 4, 4).
 
@@ -132,6 +133,9 @@ def mask_consistency(
     a leg one view lacks would make the leg of the opposite view unexplained), and, with
     ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part the
     check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
+    With ``grow_px`` > 0 a missing part may also reach up to that many pixels beyond the coarse
+    silhouette, inside the other views' hull (grown from the core pixel by pixel through background
+    the hull covers): a limb the coarse mesh draws thinner than the truth is still found whole.
     """
     fg = masks > 0.5
     hull = others_hull(masks, mvp, ortho_scale, grid)
@@ -139,7 +143,14 @@ def mask_consistency(
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
         core = erode(coarse, inset_px) & erode(hull, inset_px) & ~dilate(fg, inset_px)
-        missing = dilate(core, 2 * inset_px) & ~fg & coarse
+        if grow_px > 0:
+            allowed = ~fg & hull & dilate(coarse, grow_px)
+            missing = core & allowed
+            for _ in range(2 * inset_px + grow_px):
+                missing = dilate(missing, 1) & allowed
+            missing |= dilate(core, 2 * inset_px) & ~fg & coarse
+        else:
+            missing = dilate(core, 2 * inset_px) & ~fg & coarse
         if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
     extra = fg & ~dilate(hull, tolerance_px)
