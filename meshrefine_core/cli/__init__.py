@@ -33,6 +33,26 @@ def _say(msg: str) -> None:
 
 
 # --------------------------------------------------------------------------- commands
+def _add_meshes(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "meshes", nargs="*", help="meshes (default: the five packaged meshes, meshrefine_core/data/meshes/*.obj)"
+    )
+
+
+def _add_json(p: argparse.ArgumentParser, default: str | None = None, help: str = "write results as JSON here") -> None:
+    p.add_argument("--json", default=default, help=help)
+
+
+def _add_set(p: argparse.ArgumentParser, help: str) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help=help)
+
+
+def _add_tiny(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
+    )
+
+
 def _lazy(module: str, func: str) -> Callable[[argparse.Namespace], int]:
     """A command handler imported on use, so ``--help`` and light commands stay fast."""
 
@@ -275,9 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bsub = b.add_subparsers(dest="bench", metavar="WHAT")
     br = bsub.add_parser("refine", parents=[common], help="refinement quality/speed")
-    br.add_argument(
-        "meshes", nargs="*", help="meshes (default: the five packaged meshes, meshrefine_core/data/meshes/*.obj)"
-    )
+    _add_meshes(br)
     br.add_argument("--iters", type=int, default=2000)
     br.add_argument("--coarse", default="decimate", choices=["decimate", "hull"])
     br.add_argument(
@@ -304,10 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="also run beside N busy one-thread processes and report the slowdown (wall time vs alone)",
     )
-    br.add_argument(
-        "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field (repeatable)"
-    )
-    br.add_argument("--json", default=None, help="write results as JSON here")
+    _add_set(br, "a RefineParams field (repeatable)")
+    _add_json(br)
     br.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_refine"))
     bb = bsub.add_parser(
         "robust",
@@ -317,21 +333,19 @@ def build_parser() -> argparse.ArgumentParser:
         "x variants (before: robust options off; after: the defaults), in parallel processes; resumable "
         "(cells already in --json are skipped); prints the summary table (docs/refine.md).",
     )
-    bb.add_argument("meshes", nargs="*", help="meshes (default: the five packaged meshes)")
+    _add_meshes(bb)
     bb.add_argument("--iters", type=int, default=500)
     bb.add_argument("--targets", default="clean,warp,rotate,noise,mask-drop,mask-blob,all", metavar="T[,T...]")
     bb.add_argument("--seeds", default="0,1,2", metavar="S[,S...]")
     bb.add_argument("--variants", default="before,after", metavar="V[,V...]")
     bb.add_argument("--jobs", type=int, default=2, help="processes at a time, one thread each (default 2)")
-    bb.add_argument(
-        "--set", action="append", default=[], metavar="FIELD=VALUE", help="a RefineParams field for every cell"
-    )
-    bb.add_argument("--json", default="robust.json", help="the rows (read first: its cells are not rerun)")
+    _add_set(bb, "a RefineParams field for every cell")
+    _add_json(bb, "robust.json", "the rows (read first: its cells are not rerun)")
     bb.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_robust"))
     bt = bsub.add_parser("render", parents=[common], help="rasteriser speed")
     bt.add_argument("--faces", type=int, default=20000)
     bt.add_argument("--resolution", type=int, default=256)
-    bt.add_argument("--json", default=None, help="write results as JSON here")
+    _add_json(bt)
     bt.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_render"))
     bg = bsub.add_parser(
         "generate",
@@ -349,10 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stages", default="single,single-fast,multiview,masks", help="comma-separated (default: all four)"
     )
     bg.add_argument("--cache", default=None, help="the full-size models folder (default ~/.cache/meshrefine/bench)")
-    bg.add_argument("--json", default=None, help="write results as JSON here")
-    bg.add_argument(
-        "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
-    )
+    _add_json(bg)
+    _add_tiny(bg)
     bg.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_generate"))
     bs = bsub.add_parser(
         "resident",
@@ -369,10 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--mask", default="silhouette", choices=["silhouette", "auto", "sam"], help="single.mask")
     bs.add_argument("--models-dir", default=None, help="a models folder instead of the full-size random ones")
     bs.add_argument("--timeout", type=float, default=1800.0, help="seconds per request")
-    bs.add_argument("--json", default=None, help="write results as JSON here")
-    bs.add_argument(
-        "--tiny", action="store_true", help="tiny models instead: checks that it runs (figures mean nothing)"
-    )
+    _add_json(bs)
+    _add_tiny(bs)
     bs.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_resident"))
     bi = bsub.add_parser(
         "imagefit",
@@ -381,12 +391,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Pixel error of the picture-to-silhouette fit (pipelines/image_fit.py) per method and cut-out "
         "on the packaged meshes, and the IoU of pictures of other objects (cli/bench/imagefit.py).",
     )
-    bi.add_argument("meshes", nargs="*", help="meshes (default: the five packaged meshes)")
+    _add_meshes(bi)
     bi.add_argument("--cases", type=int, default=20)
     bi.add_argument("--rotation", type=float, default=0.0, metavar="DEG", help="random rotation within ±DEG too")
     bi.add_argument("--methods", default="search,gradient,moments", metavar="M[,M...]")
     bi.add_argument("--cutouts", default="alpha,threshold", metavar="C[,C...]")
-    bi.add_argument("--json", default=None, help="write the rows as JSON here")
+    _add_json(bi, help="write the rows as JSON here")
     bi.set_defaults(func=_lazy("meshrefine_core.cli.bench", "cli_bench_imagefit"))
 
     w = sub.add_parser(
