@@ -252,8 +252,7 @@ class MESHREFINE_OT_install_deps(bpy.types.Operator):
             INSTALL["report"] = msg
             self.report({"ERROR"}, msg)
             return {"CANCELLED"}
-        if task_running():
-            self.report({"WARNING"}, "an installation or kernel compilation is already running")
+        if busy(self.report):
             return {"CANCELLED"}
         prefs = get_prefs(context)
         target, python = deps_dir(prefs), deps.blender_python()
@@ -315,6 +314,14 @@ def task_running() -> bool:
     return job is not None and not job.done()
 
 
+def busy(report) -> bool:
+    """True (and a warning reported) while an installation or kernel compilation runs: one at a time."""
+    if task_running():
+        report({"WARNING"}, "an installation or kernel compilation is already running")
+        return True
+    return False
+
+
 class MESHREFINE_OT_check_setup(bpy.types.Operator):
     """Check that the worker's interpreter finds every dependency, and report what is missing"""
 
@@ -324,8 +331,7 @@ class MESHREFINE_OT_check_setup(bpy.types.Operator):
     def execute(self, context):
         from .worker_client import build_env
 
-        if task_running():
-            self.report({"WARNING"}, "an installation or kernel compilation is already running")
+        if busy(self.report):
             return {"CANCELLED"}
         prefs = get_prefs(context)
         cfg = worker_config(prefs)
