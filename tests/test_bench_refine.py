@@ -13,6 +13,7 @@ from meshrefine_core.cli import build_parser
 from meshrefine_core.cli import main as cli_main
 from meshrefine_core.cli.bench.refine import bench_refine, perturb_kinds
 from meshrefine_core.job.errors import InputError
+from meshrefine_core.job.params import parse_overrides
 from meshrefine_core.refine import PERTURB_KINDS
 
 
@@ -177,3 +178,15 @@ def test_band_angles_inner_zone_and_seam_for_a_region():
     assert out["region"]["seam"]["edges"] == seam > 0  # the border line's edges, fixed at both ends
     assert out["whole"]["seam"]["edges"] == 0
     assert out["region"]["inner"]["edges"] == out["whole"]["inner"]["edges"] > 0  # one zone for both
+
+
+def test_bench_seed_is_stage_3s_seed_and_robust_refuses_it(capsys):
+    from meshrefine_core.cli.bench import refine_overrides
+    from meshrefine_core.refine import RefineParams
+
+    args = build_parser().parse_args(["bench", "refine", "a.obj", "--seed", "3", "--set", "w_grad=0.5"])
+    params = RefineParams.from_params(refine_overrides(args.seed, parse_overrides(args.set)))
+    assert params.seed == 3 and params.w_grad == 0.5  # --seed reaches the view sampling
+    assert RefineParams.from_params(refine_overrides(3, {"seed": 7})).seed == 7  # --set seed= wins
+    assert cli_main(["bench", "robust", "--seed", "2"]) == 1  # its seeds are --seeds
+    assert "use --seeds" in capsys.readouterr().err

@@ -6,6 +6,12 @@ import argparse
 import sys
 
 
+def refine_overrides(seed: int, overrides: dict) -> dict:
+    """The RefineParams fields of a ``bench refine`` run: ``--seed`` is stage 3's ``seed`` (its view
+    sampling), unless ``--set seed=N`` names it."""
+    return {"seed": int(seed), **overrides}
+
+
 def cli_bench_refine(args: argparse.Namespace) -> int:
     from ...job.device import resolve_device
     from ...job.errors import EXIT_ERROR, EXIT_OK
@@ -22,7 +28,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         device=resolve_device(args.device),
         perturb=args.perturb,
         perturb_seed=args.perturb_seed,
-        params=RefineParams.from_params(parse_overrides(args.set)),
+        params=RefineParams.from_params(refine_overrides(args.seed, parse_overrides(args.set))),
         region=parse_box(args.region) if args.region else None,
         competitors=args.competitors,
     )
@@ -33,10 +39,14 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
 
 
 def cli_bench_robust(args: argparse.Namespace) -> int:
-    from ...job.errors import EXIT_ERROR, EXIT_OK
+    from ...job.errors import EXIT_ERROR, EXIT_OK, InputError
     from ...job.params import parse_overrides
     from .robust import bench_robust
 
+    if args.seed:
+        raise InputError(
+            f"bench robust --seed {args.seed}: each cell's seed comes from --seeds", "use --seeds S[,S...]"
+        )
     rows = bench_robust(
         args.meshes or None,
         targets=[t for t in args.targets.split(",") if t],
