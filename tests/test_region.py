@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from mesh_cases import bumpy_sphere
 from scipy.spatial import cKDTree
 
 from meshrefine_core.job.cameras import CameraRig
@@ -33,16 +34,9 @@ RES = 64
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest
 
 
-def _bumpy_sphere(sub: int = 4):
-    m = trimesh.creation.icosphere(sub)
-    d = m.vertices
-    r = 0.35 + 0.03 * np.sin(6 * d[:, 0]) * np.sin(6 * d[:, 1] + 1) * np.sin(6 * d[:, 2] + 2)
-    return d * r[:, None], np.asarray(m.faces)
-
-
 @pytest.fixture(scope="module")
 def case():
-    vg, fg = _bumpy_sphere()
+    vg, fg = bumpy_sphere()
     rig = CameraRig.fit(vg)
     normals, masks = render_targets(vg, fg, rig, RES)
     coarse = trimesh.creation.icosphere(2)
