@@ -29,6 +29,7 @@ from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses
 from .params import RefineParams
+from .perturb import REFERENCE_RESOLUTION  # robustness lengths are in pixels of a view this size, scaled
 from .region import (
     BorderDistance,
     border_points,
@@ -38,12 +39,18 @@ from .region import (
     pixel_weights,
     step_scale,
 )
-from .robust import band_weights, blur, mask_consistency, normal_rotations, resample, residual_weights, rotation_degrees
+from .robust import (
+    band_weights,
+    blur,
+    consistency_lengths,
+    mask_consistency,
+    normal_rotations,
+    resample,
+    residual_weights,
+    rotation_degrees,
+)
 from .targets import RefineTargets
 from .views import ViewRenderer
-
-#: robustness lengths are given in pixels of a view this size (perturb.py's convention) and scaled
-REFERENCE_RESOLUTION = 256
 
 #: ``snapshot(step, vertices, faces) -> preview path or None``, called every ``snapshot_every`` steps.
 SnapshotCallback = Callable[[int, np.ndarray, np.ndarray], Optional[str]]
@@ -104,9 +111,7 @@ def static_weights(
             renderer.mvp,
             renderer.pixel_size,
             coarse,
-            tolerance_px=round(p.consistency_tolerance_px * px),
-            inset_px=max(1, round(p.consistency_inset_px * px)),
-            grow_px=round(p.consistency_grow_px * px),
+            **consistency_lengths(p, res),
         )
         weights = weights * c.weights
         extra, missing = c.shares(targets.masks)

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as tf
 
-from .perturb import dilate
+from .perturb import REFERENCE_RESOLUTION, dilate
 
 
 def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
@@ -143,14 +143,13 @@ def mask_consistency(
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
         core = erode(coarse, inset_px) & erode(hull, inset_px) & ~dilate(fg, inset_px)
-        if grow_px > 0:
+        missing = dilate(core, 2 * inset_px) & ~fg & coarse
+        if grow_px > 0:  # also past the coarse silhouette, through background the other views' hull covers
             allowed = ~fg & hull & dilate(coarse, grow_px)
-            missing = core & allowed
+            grown = core & allowed
             for _ in range(2 * inset_px + grow_px):
-                missing = dilate(missing, 1) & allowed
-            missing |= dilate(core, 2 * inset_px) & ~fg & coarse
-        else:
-            missing = dilate(core, 2 * inset_px) & ~fg & coarse
+                grown = dilate(grown, 1) & allowed
+            missing |= grown
         if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
     extra = fg & ~dilate(hull, tolerance_px)
@@ -158,6 +157,18 @@ def mask_consistency(
         extra &= ~dilate(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
     weights = (~(extra | missing)).to(masks.dtype)
     return Consistency(weights, extra, missing, hull)
+
+
+def consistency_lengths(p, resolution: int) -> dict:
+    """:func:`mask_consistency`'s pixel lengths for ``resolution``² views from ``p``'s
+    ``consistency_tolerance_px``, ``consistency_inset_px`` and ``consistency_grow_px``, which are given
+    in pixels of a 256² view (stage 3's RefineParams and the masks stage's MaskParams both carry them)."""
+    px = resolution / REFERENCE_RESOLUTION
+    return {
+        "tolerance_px": round(p.consistency_tolerance_px * px),
+        "inset_px": max(1, round(p.consistency_inset_px * px)),
+        "grow_px": round(p.consistency_grow_px * px),
+    }
 
 
 # --------------------------------------------------------------------------- coarse silhouette band

@@ -157,7 +157,7 @@ def check_consistency(ctx, p: MaskParams, per_view: list[dict]) -> dict:
     writes ``multiview/consistency_XX.png``; returns the info keys ``distrusted`` and ``consistency``."""
     import torch
 
-    from ..refine.robust import mask_consistency
+    from ..refine.robust import consistency_lengths, mask_consistency
 
     cams = ctx.path("cameras.json")
     if not cams.exists():
@@ -166,15 +166,12 @@ def check_consistency(ctx, p: MaskParams, per_view: list[dict]) -> dict:
     rig = CameraRig.load(cams)
     masks = np.stack([read_mask_png(ctx.path(f"multiview/{view_file('mask', i)}")) for i in range(N_VIEWS)])
     coarse = np.stack([read_mask_png(ctx.path(f"render/{view_file('mask', i)}")) for i in range(N_VIEWS)])
-    px = masks.shape[-1] / 256
     c = mask_consistency(
         torch.as_tensor(masks, dtype=torch.float32),
         torch.as_tensor(rig.mvp(), dtype=torch.float32),
         rig.ortho_scale,
         torch.as_tensor(coarse, dtype=torch.float32),
-        tolerance_px=round(p.consistency_tolerance_px * px),
-        inset_px=max(1, round(p.consistency_inset_px * px)),
-        grow_px=round(p.consistency_grow_px * px),
+        **consistency_lengths(p, masks.shape[-1]),
     )
     extra, missing = c.shares(torch.as_tensor(masks))
     distrusted = []
