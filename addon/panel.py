@@ -135,6 +135,9 @@ class VIEW3D_PT_meshrefine_controls(_Base, bpy.types.Panel):
                 col.prop_search(s, "region_group", obj, "vertex_groups", text="Group")
             else:
                 col.prop(s, "region_group", text="Group")
+        elif s.region_mode == "SELECTION" and context.mode != "EDIT_MESH":
+            # outside Edit Mode the faces Blender stored as selected count (a new primitive: all)
+            _wrapped(col, "Not in Edit Mode: each object's stored face selection counts", "INFO")
         col.prop(s, "texture")
         col.prop(s, "hide_coarse")
         col.prop(s, "job_dir")

@@ -110,7 +110,12 @@ settings.region_mode = "SELECTION"
 SELECTION_AFTER = """
 out["picked"] = picked
 out["modes"] = sorted({o.mode for o in bpy.data.objects if o.name in names})
+def hint():  # the Controls panel's note that outside Edit Mode the stored face selection counts
+    return "stored face selection" in " ".join(e["args"].get("text", "")
+                                               for e in bh.draw_panel(panel.VIEW3D_PT_meshrefine_controls).calls("label"))
+out["hint_in_edit"] = hint()
 bpy.ops.object.mode_set(mode="OBJECT")
+out["hint_in_object"] = hint()
 out["unchanged"] = bh.snapshot(names) == before
 """
 
@@ -154,6 +159,7 @@ def test_use_selection_region_is_the_selected_faces(tmp_path):
     assert res["modes"] == ["EDIT"]  # the run went from Edit Mode
     job = _check_run(res)
     assert res["unchanged"]  # the user's objects: only a new one was added
+    assert not res["hint_in_edit"] and res["hint_in_object"]  # the panel says what counts outside Edit Mode
     picked = np.unique(np.round(np.array(res["picked"]), 6), axis=0)
     assert len(picked) == 4 + 2 + 12  # top (4) and front (4, 2 shared) of the cube, the nose's cap (12)
     v, _ = ply.read_ply(job.path("coarse.ply"))

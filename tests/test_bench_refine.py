@@ -190,3 +190,23 @@ def test_bench_seed_is_stage_3s_seed_and_robust_refuses_it(capsys):
     assert RefineParams.from_params(refine_overrides(3, {"seed": 7})).seed == 7  # --set seed= wins
     assert cli_main(["bench", "robust", "--seed", "2"]) == 1  # its seeds are --seeds
     assert "use --seeds" in capsys.readouterr().err
+
+
+def test_region_crossings_count_only_pairs_with_a_moved_face_as_new():
+    import numpy as np
+
+    from meshrefine_core.cli.bench.refine import region_crossings
+    from meshrefine_core.mesh.checks import self_intersecting_pairs
+
+    boxes = [trimesh.creation.box((0.4, 0.4, 0.4)).apply_translation(t) for t in ((0, 0, 0), (0.25, 0.1, 0.05))]
+    far = [b.copy().apply_translation((2, 0, 0)) for b in boxes]  # a second crossing pair, far away
+    mesh = trimesh.util.concatenate(boxes + far)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    w = np.zeros(len(v))
+    w[8:16] = 1.0  # the second box of the first pair is the region; the far pair is the user's own
+    all_pairs = len(self_intersecting_pairs(v, f))
+    out = region_crossings(v, f, w, v, f)  # the region run left everything where it was
+    assert out["coarse"] == out["coarse_repaired"] == out["refined"] == all_pairs > 0
+    assert 0 < out["new"] < all_pairs
+    assert out["new"] == all_pairs // 2  # the two pairs of boxes cross alike: only the region's counts
+    assert region_crossings(v, f, np.zeros(len(v)) + (np.arange(len(v)) >= 16), v, f)["new"] == all_pairs // 2

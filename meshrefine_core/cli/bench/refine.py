@@ -189,7 +189,7 @@ def fault_test(faults, rig: CameraRig, grow_px: int = 3) -> Callable[[np.ndarray
 
 
 #: what stage 3's last log row says about its robust options (refine/optimize.py), copied into the row
-ROBUST_RECORD = ("consistency", "normal_rotation_deg", "self_intersections", "after_untangle")
+ROBUST_RECORD = ("consistency", "normal_rotation_deg", "registration_px", "self_intersections", "after_untangle")
 
 
 def bench_one(
@@ -309,6 +309,7 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
         # over the fixed vertices stage 3 keeps: its manifold repair (remesh/repair.py) drops the
         # vertices only duplicate (folded) faces use, in every run, region or not
         **outside_displacement(v_c, f_c, w, v_r),
+        "crossings": region_crossings(v_c, f_c, w, v_r, f_r),
         "seconds": round(seconds, 2),
         "cpu_seconds": round(cpu, 2),
         "whole_seconds": round(whole_seconds, 2),
@@ -353,6 +354,28 @@ def outside_displacement(v_c, f_c, w, v_r) -> dict:
     fixed = (w == 0) & kept
     d = cKDTree(v_r).query(v_c[fixed], workers=1)[0] if fixed.any() else np.zeros(1)
     return {"outside_max_displacement": float(d.max()), "outside_removed_by_repair": int(((w == 0) & ~kept).sum())}
+
+
+def region_crossings(v_c, f_c, w, v_r, f_r) -> dict:
+    """Self-intersecting face pairs of a region run against its input: ``coarse`` (the input as
+    given), ``coarse_repaired`` (after the manifold repair stage 3 always makes first:
+    remesh/repair.py ``make_manifold``, whose re-split folds may cross), ``refined`` (the result)
+    and ``new``, the result's pairs with a face that has a corner other than a fixed coarse vertex
+    (the pairs among fixed faces are the user's own geometry, which a region run may not move)."""
+    from ...mesh.checks import self_intersecting_pairs
+    from ...remesh.repair import make_manifold
+
+    vm, fm = make_manifold(v_c, f_c)[:2]
+    pairs = self_intersecting_pairs(v_r, f_r)
+    fixed = np.asarray(v_c)[np.asarray(w) == 0]
+    kept = cKDTree(fixed).query(v_r, workers=1)[0] == 0 if len(fixed) else np.zeros(len(v_r), bool)
+    new = ~kept[np.asarray(f_r)[pairs]].all(2).all(1) if len(pairs) else np.zeros(0, bool)
+    return {
+        "coarse": int(len(self_intersecting_pairs(v_c, f_c))),
+        "coarse_repaired": int(len(self_intersecting_pairs(vm, fm))),
+        "refined": int(len(pairs)),
+        "new": int(new.sum()),
+    }
 
 
 def _angle_stats(x: np.ndarray) -> dict:
@@ -520,6 +543,12 @@ def format_row(r: dict) -> str:
             + ", ".join(f"{k} {b['inner']['p95_deg']}" for k, b in band.items() if "inner" in b)
             + f"; seam mean {band.get('refined', {}).get('seam', {}).get('mean_deg')}"
         )
+        x = reg.get("crossings")
+        if x:
+            lines.append(
+                f"{'':<15} crossing face pairs: coarse {x['coarse']} ({x['coarse_repaired']} after stage 3's manifold "
+                f"repair), region run {x['refined']}, {x['new']} with a face that moved"
+            )
     comp = r.get("competitors")
     if comp:
         lines.append(
