@@ -108,14 +108,26 @@ def picture_fit(job_root: str) -> dict | None:
 
 
 # --------------------------------------------------------------------------- images
+def used_elsewhere(img) -> bool:
+    """Whether another datablock (a material's image node, a texture, a brush ...) uses ``img``: the
+    add-on then updates it in place or leaves it, never removes it (it may be in the user's work)."""
+    return bool(bpy.data.user_map(subset=[img]).get(img))
+
+
 def load_image(name: str, path: str):
-    """An image datablock ``name`` showing the file ``path`` (reloaded if it exists already)."""
+    """An image datablock ``name`` showing the file ``path`` (reloaded if it exists already; an
+    existing one is pointed at the new file, so materials using it keep it)."""
     img = bpy.data.images.get(name)
-    if img is not None and img.source == "FILE" and bpy.path.abspath(img.filepath) == os.path.abspath(path):
+    if img is not None and img.source == "FILE":
+        if bpy.path.abspath(img.filepath) != os.path.abspath(path):
+            img.filepath = path
         img.reload()
         return img
     if img is not None:
-        bpy.data.images.remove(img)
+        if used_elsewhere(img):
+            img.name = f"{name} (old)"  # not ours to remove: a new one takes the name
+        else:
+            bpy.data.images.remove(img)
     img = bpy.data.images.load(path, check_existing=False)
     img.name = name
     return img
@@ -141,8 +153,7 @@ def sheet_image(name: str, paths: list[str], cols: int = 3):
         sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = t[:h, :w]
     img = bpy.data.images.get(name)
     if img is not None and tuple(img.size) != (cols * w, rows * h):
-        bpy.data.images.remove(img)
-        img = None
+        img.scale(cols * w, rows * h)  # resized in place: whatever uses it keeps it
     if img is None:
         img = bpy.data.images.new(name, width=cols * w, height=rows * h, alpha=True)
     img.pixels.foreach_set(np.ascontiguousarray(sheet[::-1]).ravel())
@@ -163,8 +174,8 @@ def load_stage_images(job_root: str, base: str, stage: str) -> list[str]:
         paths = [os.path.join(job_root, f) for f in files]
         if not all(os.path.isfile(p) for p in paths):
             old = bpy.data.images.get(image_name(base, kind)) if kind in optional else None
-            if old is not None:  # e.g. the region's targets after a run without a region: not stale ones
-                bpy.data.images.remove(old)
+            if old is not None and not used_elsewhere(old):  # e.g. the region's targets after a run
+                bpy.data.images.remove(old)  # without a region: no stale sheet (unless the user's work has it)
             continue
         name = image_name(base, kind)
         img = sheet_image(name, paths) if sheet else load_image(name, paths[0])

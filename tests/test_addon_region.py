@@ -85,8 +85,15 @@ settings.region_mode, settings.region_group = "GROUP", "top"
 #: after the group run: the same job without a region; its targets (files and image) go
 GROUP_AFTER = """
 settings.region_mode = "NONE"
+name = results.image_name(c.base_name, "targets")
+mat = bpy.data.materials.new("uses the targets")  # the user put the sheet into a material
+mat.use_nodes = True
+mat.node_tree.nodes.new("ShaderNodeTexImage").image = bpy.data.images[name]
 out["whole_views"] = run(step="VIEWS", stages="masks")
-out["targets_after"] = results.image_name(c.base_name, "targets") in bpy.data.images
+out["kept_while_used"] = name in bpy.data.images and mat.node_tree.nodes["Image Texture"].image is not None
+bpy.data.materials.remove(mat)
+out["whole_views_2"] = run(step="VIEWS", stages="masks")
+out["targets_after"] = name in bpy.data.images
 """
 
 #: all three objects in Edit Mode; the Body's top and front faces and the Nose's front cap selected
@@ -149,6 +156,8 @@ def test_vertex_group_region_keeps_the_rest_exactly(tmp_path):
     assert 0 < (np.array(res["region"]) > 0).sum() <= 4  # the cube's top only
     assert res["whole_views"].get("ok") == ["FINISHED"], res["whole_views"]
     assert not job.path(REGION_FILE).exists() and not job.path("multiview/target_normal_00.png").exists()
+    assert res["kept_while_used"]  # a material uses the sheet: never removed
+    assert res["whole_views_2"].get("ok") == ["FINISHED"], res["whole_views_2"]
     assert res["targets_after"] is False  # no stale Targets image once the job has no region
 
 
