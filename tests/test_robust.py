@@ -149,10 +149,48 @@ def test_blur_is_linear_differentiable_and_keeps_the_mean():
     assert R.resample(w, 32).shape == (6, 32, 32) and torch.allclose(R.resample(w, 32).mean(), w.mean(), atol=1e-5)
 
 
+def test_affine_field_and_shift_images():
+    theta = torch.tensor([[1.0, -2.0, 0.5, 0.0, 0.0, -1.0]])  # t = (1, -2), M = [[0.5, 0], [0, -1]]
+    e = R.affine_field(theta, 5, 9)
+    assert torch.allclose(e[0, 2, 4], torch.tensor([1.0, -2.0]))  # the centre moves by t
+    assert torch.allclose(e[0, 0, 8], torch.tensor([1.5, -1.0]))  # top right: u = (1, -1)
+    img = torch.zeros(1, 16, 16, 2)
+    img[0, 5, 7] = torch.tensor([1.0, 2.0])
+    shift = torch.zeros(1, 16, 16, 2)
+    shift[..., 0], shift[..., 1] = 2.0, -1.0  # out[p] = img[p + (2, -1)]: the dot moves left 2, down 1
+    out = R.shift_images(img, shift)
+    assert torch.allclose(out[0, 6, 5], torch.tensor([1.0, 2.0])) and float(out.abs().sum()) == pytest.approx(3.0)
+
+
+def test_register_views_undoes_an_affine_warp_of_all_but_the_start_view(case):
+    n, m = case["normals"], case["masks"]
+    img = torch.cat([n * m[..., None], m[..., None]], -1)
+    still = R.register_views(img, img)
+    assert float(still.abs().max()) < 0.02  # consistent views stay put
+    true = torch.zeros(6, 6)
+    true[1:, :2] = torch.tensor([[1.5, -1.0], [-2.0, 0.5], [0.8, 1.2], [-1.0, -1.5], [2.0, 0.0]])
+    true[1:, 2] = torch.linspace(-0.8, 0.8, 5)  # and a little scale along the columns
+    moved = R.shift_images(img, R.affine_field(true, RES, RES))  # target(q) = render(q + e(q))
+    before = img.clone()
+    got = R.register_views(img, moved, max_px=4.0)
+    assert torch.equal(img, before)
+    assert float(got[0].abs().max()) == 0.0  # the start view is the reference
+    e = R.affine_field(got, RES, RES) + R.affine_field(true, RES, RES)  # moved(q + ê) = img(q): ê ≈ −e
+    fg = m > 0.5
+    left = e.norm(dim=-1)[fg].mean()
+    assert left < 0.2 * R.affine_field(true, RES, RES).norm(dim=-1)[fg].mean(), float(left)
+    capped = R.register_views(img, moved, max_px=0.5)
+    assert float((capped[:, :2].norm(dim=1) + capped[:, 2:].abs().sum(1)).max()) <= 0.5 + 1e-5
+
+
 def test_params_switch_the_options():
     p = RefineParams()  # the defaults docs/refine.md's measurements chose
     assert p.consistency and p.sil_band_px == 4 and p.align_normals
     assert p.irls_every == 0 and p.warp_blur_px == 0
+    assert p.register_at == (0.5, 0.625, 0.75, 0.875) and not p.register_normals
+    assert RefineParams.from_params({"register_at": []}).register_at == ()  # off
+    with pytest.raises(InputError, match="refine.register_at"):
+        RefineParams.from_params({"register_at": [0.5, 1.0]})  # fractions of the steps, inside (0, 1)
     off = RefineParams.from_params({"consistency": False, "sil_band_px": 0, "align_normals": False})
     assert not off.consistency and off.sil_band_px == 0
     q = RefineParams.from_params({"consistency": True, "irls_every": 25, "sil_band_px": 3})
@@ -190,3 +228,22 @@ def test_a_short_refine_under_a_blob_stays_closer_with_the_robust_options(case):
     record = next(r["consistency"] for r in log if "consistency" in r)
     assert record["extra"][5] > 0.05 and max(record["missing"]) < 0.01
     assert torch.equal(targets.masks, before)
+
+
+def test_refine_registers_a_view_that_disagrees_by_a_shift(case):
+    # view 2 shifted up by 2 px (a generator's views disagree by a few pixels): every other view
+    # sees the height too, so stage 3's mesh mostly holds its place and the registration finds the shift
+    n, m = case["normals"], case["masks"]
+    theta = torch.zeros(6, 6)
+    theta[2, 1] = 2.0
+    img = R.shift_images(torch.cat([n * m[..., None], m[..., None]], -1), R.affine_field(theta, RES, RES))
+    targets = RefineTargets(torch.nn.functional.normalize(img[..., :3], dim=-1, eps=1e-12), img[..., 3].clamp(0, 1))
+    vc, fc = _ellipsoid(3)
+    log = refine_mesh(vc, fc, targets, case["rig"], _short(register_at=(0.5, 0.75)))[2]
+    px = log[-1]["registration_px"]
+    assert len(px) == 2 and px[-1][0] == 0.0
+    # measured (masks only, the default): 0.92 then 1.34 px (the mesh has followed the view a little
+    # by then; each registration takes back more of it), the mirror view 4 0.62, the others under 0.25
+    others = max(px[-1][i] for i in (1, 3, 4, 5))
+    assert px[0][2] < px[-1][2] < 2.5 and px[-1][2] > 1.0 and px[-1][2] > 2 * others, px
+    assert "registration_px" not in refine_mesh(vc, fc, targets, case["rig"], _short(iters=20, register_at=[]))[2][-1]

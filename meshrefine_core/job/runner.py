@@ -154,8 +154,9 @@ for _s in [
         param_keys=["seed"],
         # 2: robust weights (consistency, silhouette band, normal alignment) on by default;
         # 3: the final untangle runs up to 200 rounds, until no faces cross or it stalls;
-        # 4: a missing mask part may reach past the coarse silhouette (refine.consistency_grow_px)
-        version="4",
+        # 4: a missing mask part may reach past the coarse silhouette (refine.consistency_grow_px);
+        # 5: each view but the start view registered to the mesh by an affine map (refine.register_at)
+        version="5",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

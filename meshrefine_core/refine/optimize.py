@@ -40,14 +40,17 @@ from .region import (
     step_scale,
 )
 from .robust import (
+    affine_field,
     band_weights,
     blur,
     consistency_lengths,
     mask_consistency,
     normal_rotations,
+    register_views,
     resample,
     residual_weights,
     rotation_degrees,
+    shift_images,
 )
 from .targets import RefineTargets
 from .views import ViewRenderer
@@ -229,6 +232,37 @@ def refine_mesh(
         record.setdefault("normal_rotation_deg", []).append([round(x, 3) for x in rotation_degrees(rot)])
         return RefineTargets(torch.einsum("vij,vhwj->vhwi", rot, tg.normals), tg.masks)
 
+    # not with a region: its targets outside it are the coarse mesh's own renders, already registered
+    reg_steps = set() if region is not None else {int(round(f * p.iters)) for f in p.register_at} - {0}
+    base, base_trust, theta, irls_w = targets, trust, None, None
+
+    def registered() -> tuple[RefineTargets, torch.Tensor | None]:
+        """The start targets and their trust moved onto the current mesh's render (``register_at``),
+        at the targets' own resolution; the maps start from the last registration's."""
+        nonlocal theta
+        r = base.resolution
+        with torch.no_grad():
+            now = renderer.render(opt.vertices, opt.faces, r, None, topo, face_weight=p.face_normal_weight)
+        img = base.image()
+        theta = register_views(
+            now,
+            img,
+            base_trust,
+            max_px=p.register_max_px * r / REFERENCE_RESOLUTION,
+            init=theta,
+            channels=(0, 1, 2, 3) if p.register_normals else (3,),
+        )
+        e = affine_field(theta, r, r)
+        moved = shift_images(img, e)
+        m = moved[..., 3].clamp(0.0, 1.0)
+        n = torch.nn.functional.normalize(moved[..., :3], dim=-1, eps=1e-12)
+        tr = None if base_trust is None else shift_images(base_trust[..., None] - 1.0, e)[..., 0] + 1.0
+        fg = base.masks > 0.5
+        record.setdefault("registration_px", []).append(
+            [round(float(e[i][fg[i]].norm(dim=-1).mean()) if fg[i].any() else 0.0, 3) for i in range(len(e))]
+        )
+        return RefineTargets(n, m), tr
+
     t0 = time.perf_counter()
     clamped = 0
     res = res_at(0)
@@ -258,13 +292,19 @@ def refine_mesh(
         if new_res != res or it == 0:
             res = new_res
             opt.params = replace(opt.params, edge_len_lims=(floor_for(res), hi))
-        if p.align_normals and (it == 0 or it == switch):
+        if it in reg_steps:
+            targets, trust = registered()
+            weights = trust if irls_w is None else (irls_w if trust is None else trust * irls_w)
+            images, weighted = {}, {}
+        if p.align_normals and (it == 0 or it == switch or it in reg_steps):
             targets, images, weighted = aligned(targets, it), {}, {}
+            if it == 0:
+                base = targets
         if p.irls_every > 0 and it >= irls_from and (it - irls_from) % p.irls_every == 0:
             with torch.no_grad():  # the current residual, all six views at full resolution
                 now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)
-                irls = residual_weights(now, targets.image(full_res), p.irls_scale)
-            weights, weighted = (irls if trust is None else trust * irls), {}
+                irls_w = residual_weights(now, targets.image(full_res), p.irls_scale)
+            weights, weighted = (irls_w if trust is None else trust * irls_w), {}
         if res not in images:
             images = {res: targets.image(res)}  # keep only the current resolution's targets
             target_box = {res: foreground_box(images[res].abs().sum(-1))}

@@ -87,6 +87,16 @@ class RefineParams(Params):
     #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
     #: 256² view) during the full-resolution steps (0: off)
     warp_blur_px: float = bounded(0.0, 0, 16)
+    #: per-view registration: at these fractions of the steps each view but the start view is moved
+    #: onto the current mesh's render by an affine map (refine/robust.py ``register_views``: a
+    #: generator's views disagree by a few pixels), the targets and their weights resampled with
+    #: it; each registration starts from the last, so they converge as the mesh does (empty: off)
+    register_at: tuple[float, ...] = bounded((0.5, 0.625, 0.75, 0.875), 0, 1, lo_open=True, hi_open=True)
+    #: ... each map at most this many pixels (of a 256² view) at the view's corners
+    register_max_px: float = bounded(4.0, 0, 64)
+    #: ... matching the normals too, not only the masks (better under the warp alone, worse when
+    #: the normals are rotated or noisy: docs/refine.md "Registering each view")
+    register_normals: bool = False
     #: localized refinement (refine/region.py; only with a region): the width, in units of the bbox
     #: diagonal, of the band just inside the region's border over which the step fades to 0
     region_falloff: float = bounded(0.05, 0, 1)

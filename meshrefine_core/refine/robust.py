@@ -25,6 +25,7 @@ All are pure: new tensors, inputs untouched, no gradients (the weights are const
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -278,3 +279,81 @@ def resample(weights: torch.Tensor, resolution: int) -> torch.Tensor:
         return weights
     mode = "area" if resolution < weights.shape[-1] else "bilinear"
     return tf.interpolate(weights[:, None], size=(resolution, resolution), mode=mode)[:, 0]
+
+
+# --------------------------------------------------------------------------- per-view registration
+def affine_field(theta: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(B, H, W, 2) displacements in pixels (column, row) of per-view affine maps ``theta`` (B, 6):
+    e(q) = t + M·u, u the pixel's position in [-1, 1]² about the view's centre, t = theta[:, :2]
+    and M = theta[:, 2:] as a 2×2 (row-major), both in pixels."""
+    ys = torch.linspace(-1.0, 1.0, h, dtype=theta.dtype, device=theta.device)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=theta.dtype, device=theta.device)
+    u = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1)  # (H, W, 2): column, row
+    m = theta[:, 2:].view(-1, 2, 2)
+    return theta[:, None, None, :2] + torch.einsum("bij,hwj->bhwi", m, u)
+
+
+def shift_images(images: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, C) ``images`` resampled bilinearly at pixel + ``disp`` (B, H, W, 2), zeros outside."""
+    b, h, w, _ = images.shape
+    ys = torch.arange(h, dtype=disp.dtype, device=disp.device)
+    xs = torch.arange(w, dtype=disp.dtype, device=disp.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    x = (2.0 * (gx + disp[..., 0]) + 1.0) / w - 1.0
+    y = (2.0 * (gy + disp[..., 1]) + 1.0) / h - 1.0
+    out = tf.grid_sample(
+        images.permute(0, 3, 1, 2), torch.stack([x, y], -1), mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+    return out.permute(0, 2, 3, 1)
+
+
+def register_views(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    fixed: Sequence[int] = (0,),
+    levels: Sequence[int] = (64, 128),
+    steps: int = 40,
+    max_px: float = 4.0,
+    init: torch.Tensor | None = None,
+    channels: Sequence[int] = (0, 1, 2, 3),
+) -> torch.Tensor:
+    """(6, 6) per-view affine maps (:func:`affine_field`, pixels of the targets' resolution) that move
+    each ``target`` view onto ``pred`` ((6, H, W, 4) [n·m, m]): minimise the L1 of the two, both
+    area-downsampled to each of ``levels`` in turn (coarse to fine: a wider basin first, and cheap),
+    ``weights`` (6, H, W) on the target's pixels moved with them (where they are 0, neither image
+    counts); the ``fixed`` views (the start view: the reference the others disagree with) stay put,
+    and every map is clamped to ``max_px`` at the view's corners."""
+    b, h, w, _ = target.shape
+    theta = torch.zeros(b, 6, dtype=torch.float32) if init is None else init.detach().clone().float()
+    theta.requires_grad_(True)
+    free = torch.ones(b, 1)
+    free[list(fixed)] = 0.0
+    # weighted L1, w·|T − P| at the target's moved pixels: the weights move with the target
+    ch = list(channels)
+    target, pred = target[..., ch], pred[..., ch]
+    tgt = target if weights is None else torch.cat([target * weights[..., None], weights[..., None]], -1)
+
+    def down(img: torch.Tensor, r: int) -> torch.Tensor:
+        if r >= h:
+            return img.float()
+        return tf.interpolate(img.permute(0, 3, 1, 2).float(), size=(r, r), mode="area").permute(0, 2, 3, 1)
+
+    adam = torch.optim.Adam([theta], lr=0.05)
+    with torch.enable_grad():
+        for r in levels:
+            p, t, k = down(pred.detach(), r), down(tgt.detach(), r), min(r, h) / h
+            for _ in range(steps):
+                adam.zero_grad()
+                moved = shift_images(t, affine_field(theta * free * k, t.shape[1], t.shape[2]))
+                if weights is not None:  # [w·T, w] moved: w·T − w·P
+                    moved = moved[..., :-1] - moved[..., -1:] * p
+                    loss = moved.abs().mean()
+                else:
+                    loss = (moved - p).abs().mean()
+                loss.backward()
+                adam.step()
+                with torch.no_grad():  # |t| + |M|·√2 bounds the corner displacement
+                    reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
+                    theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
+    return (theta * free).detach()

@@ -5,8 +5,8 @@ A grid of :func:`~meshrefine_core.cli.bench.refine.bench_one` runs: every mesh �
 perturbation kind of ``refine/perturb.py`` alone, ``all``) × seed × variant. Seed ``s`` is both the
 perturbation seed and the refinement's own (``RefineParams.seed``), so the clean runs of the seeds
 give the run-to-run spread and each faulty run compares with the clean run of its seed. Variants:
-``before`` turns the robust options off (``consistency``, ``sil_band_px``, ``align_normals``: stage 3
-as it was), ``after`` is the defaults. Cells run in ``jobs`` processes of one thread each; every
+``before`` turns the robust options off (``consistency``, ``sil_band_px``, ``align_normals``,
+``register_at``: stage 3 as it was), ``after`` is the defaults. Cells run in ``jobs`` processes of one thread each; every
 finished cell is appended to the JSON at once and a rerun with the same file skips the cells it
 holds, so an interrupted grid resumes. The summary table gives, per mesh, targets and variant, the
 mean Chamfer over the seeds, the largest ratio to that seed's clean run of the same variant, the
@@ -28,7 +28,7 @@ TARGETS = ("clean", "warp", "rotate", "noise", "mask-drop", "mask-blob", "all")
 
 #: the variants: RefineParams fields set on top of the defaults
 VARIANTS: dict[str, dict] = {
-    "before": {"consistency": False, "sil_band_px": 0.0, "align_normals": False},
+    "before": {"consistency": False, "sil_band_px": 0.0, "align_normals": False, "register_at": []},
     "after": {},
 }
 
