@@ -23,6 +23,15 @@ def is_set(settings) -> bool:
     return settings.guide_image is not None or bool(settings.guide_image_file.strip())
 
 
+def identity(settings) -> str:
+    """Which picture the panel names, cheaply (no pixels read): "image:NAME", "file:PATH" or ""."""
+    if settings.guide_image is not None:
+        return f"image:{settings.guide_image.name}"
+    if settings.guide_image_file.strip():
+        return f"file:{os.path.abspath(bpy.path.abspath(settings.guide_image_file))}"
+    return ""
+
+
 def on_disk(image) -> str:
     """The file holding exactly ``image``'s pixels, or "" (packed, generated, edited or missing)."""
     if image.source != "FILE" or image.packed_file is not None or image.is_dirty:

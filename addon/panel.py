@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bpy
 
+from . import guide_image
 from .results import distrusted_views, image_name, picture_fit, stage_records, stage_warnings
 
 
@@ -46,7 +47,7 @@ class VIEW3D_PT_meshrefine(_Base, bpy.types.Panel):
         box.separator()
         box.prop(s, "reference")
         _step(box.row(), "REFERENCE", "Refine toward reference", "MOD_SHRINKWRAP")
-        _status(layout, st)
+        _status(layout, st, context.scene.meshrefine)
 
 
 def _step(row, step: str, text: str, icon: str) -> None:
@@ -54,7 +55,7 @@ def _step(row, step: str, text: str, icon: str) -> None:
     op.step = step
 
 
-def _status(layout, st) -> None:
+def _status(layout, st, settings) -> None:
     if st.running:
         box = layout.box()
         label = f"{st.stage}: {st.message}" if st.message else st.stage
@@ -84,20 +85,27 @@ def _status(layout, st) -> None:
         row.label(text=st.message or st.status, icon="CHECKMARK" if st.status == "done" else "INFO")
         if st.job_path:
             row.operator("meshrefine.open_job", text="", icon="FILE_FOLDER")
-    _job_notes(layout, st.job_path)
+    _job_notes(layout, st.job_path, st.picture != guide_image.identity(settings))
 
 
-def _job_notes(layout, job_root: str) -> None:
-    """The job's picture fit (image-guided stage 1: its IoU) and its stages' warnings, from job.json."""
+def _job_notes(layout, job_root: str, picture_changed: bool = False) -> None:
+    """The job's picture fit (image-guided stage 1: its IoU) and its stages' warnings, from job.json.
+    Once the panel names another picture than stage 1 used, the fit and stage 1's warnings are shown
+    as the last run's (no alert): they say nothing about the new picture until stage 1 reruns."""
     fit = picture_fit(job_root)
-    warnings = stage_warnings(job_root, stage_records(job_root))
+    stages = list(stage_records(job_root))
+    first = stage_warnings(job_root, [s for s in stages if s == "single"])
+    later = stage_warnings(job_root, [s for s in stages if s != "single"])
+    if picture_changed and (fit is not None or first):
+        _wrapped(layout, "The picture changed; until Stage 1 reruns, these are the last run's:", "INFO")
     if fit is not None:
         layout.label(text=f"Picture fit to the start view: IoU {fit['iou']:.2f}", icon="IMAGE_DATA")
-    if warnings:
-        box = layout.box()
-        box.alert = True
-        for w in warnings:
-            _wrapped(box, w, icon="ERROR")
+    for warnings, alert in ((first, not picture_changed), (later, True)):
+        if warnings:
+            box = layout.box()
+            box.alert = alert
+            for w in warnings:
+                _wrapped(box, w, icon="ERROR" if alert else "INFO")
 
 
 def _wrapped(layout, text: str, icon: str = "NONE", width: int = 42) -> None:

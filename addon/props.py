@@ -167,6 +167,9 @@ class MeshRefineState(bpy.types.PropertyGroup):
     hint: StringProperty(default="")
     error_kind: StringProperty(default="")  # e.g. HugeMeshError → offer decimation
     job_path: StringProperty(default="")
+    #: the picture the job's last stage-1 run used (guide_image.identity): its fit and warnings are
+    #: shown as the last run's once the panel names another
+    picture: StringProperty(default="")
     base_name: StringProperty(default="")
     result_object: StringProperty(default="")
     images_prefix: StringProperty(default="")

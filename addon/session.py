@@ -153,6 +153,8 @@ def begin(context, step: str = "ALL", stages_override: str = "", force: bool = F
     )
     st = state()
     st.job_path, st.base_name = spec.job_root, spec.base_name
+    if "single" in names:
+        st.picture = guide_image.identity(settings)
     if ref is not None:
         reference_targets(job, spec, ref, render.RenderOptions(engine=prefs.render_engine))
     if any(s in NEEDS_RENDER for s in names) and (

@@ -1,6 +1,7 @@
 """Image-guided stage 1 from the panel (real Blender, tiny models): a generated Blender image as the
 Picture is saved into the job folder and replaces stage 1; the panel shows the fit's IoU, a picture of
-another object gives the low-IoU warning (alert row, operator report), and 'Run all' ends in a new object."""
+another object gives the low-IoU warning (alert row, operator report), shown as the last run's once the
+Picture changes, and 'Run all' ends in a new object."""
 
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     own = np.pad(crop, ((30, 70), (60, 20)))
     img = picture("Concept", own)
     settings.guide_image = img
+    out["changed"] = drawn()  # another picture, stage 1 not rerun yet: the bar's fit shown as the last run's
     out["own_size"] = [own.shape[1], own.shape[0]]
     out["run"] = press("ALL")
     out["result"] = state.result_object
@@ -85,6 +87,10 @@ def test_run_all_with_a_blender_image_as_the_picture(tiny_models, tmp_path):
     assert "does not show this shape" in alert_text
     ious = [float(t.rsplit(" ", 1)[1]) for t, _ in bar["drawn"] if t.startswith("Picture fit to the start view: IoU")]
     assert len(ious) == 1 and ious[0] < 0.7, bar["drawn"]
+    changed = res["changed"]
+    assert any(t.startswith("The picture changed") for t, _ in changed), changed
+    assert not any(alert for _, alert in changed), changed  # the bar's warning no longer an alert
+    assert " ".join(t for t, _ in changed).count("does not show this shape") == 1  # but still there
     # the snowman's own silhouette: a good fit, no warning; Run all ends in a new object
     run = res["run"]
     assert run["result"] == ["FINISHED"] and run["status"] == "done", run
