@@ -23,13 +23,18 @@ def is_set(settings) -> bool:
     return settings.guide_image is not None or bool(settings.guide_image_file.strip())
 
 
+def _file_path(settings) -> str:
+    """The Picture file's absolute path ("" when none is set)."""
+    name = settings.guide_image_file.strip()
+    return os.path.abspath(bpy.path.abspath(settings.guide_image_file)) if name else ""
+
+
 def identity(settings) -> str:
     """Which picture the panel names, cheaply (no pixels read): "image:NAME", "file:PATH" or ""."""
     if settings.guide_image is not None:
         return f"image:{settings.guide_image.name}"
-    if settings.guide_image_file.strip():
-        return f"file:{os.path.abspath(bpy.path.abspath(settings.guide_image_file))}"
-    return ""
+    path = _file_path(settings)
+    return f"file:{path}" if path else ""
 
 
 def on_disk(image) -> str:
@@ -68,8 +73,8 @@ def single_image(settings, job_root: str) -> str:
         dst = os.path.join(job_root, FILE_NAME)
         png.write_png(dst, image_pixels(image))
         return dst
-    if settings.guide_image_file.strip():
-        path = os.path.abspath(bpy.path.abspath(settings.guide_image_file))
+    path = _file_path(settings)
+    if path:
         if not os.path.isfile(path):
             raise InputError(f"the picture {path} does not exist", "choose an image file, or clear Picture file")
         return path

@@ -149,7 +149,7 @@ def test_blur_is_linear_differentiable_and_keeps_the_mean():
     assert R.resample(w, 32).shape == (6, 32, 32) and torch.allclose(R.resample(w, 32).mean(), w.mean(), atol=1e-5)
 
 
-def test_affine_field_and_shift_images():
+def test_affine_field_and_zero_padded_warp():
     theta = torch.tensor([[1.0, -2.0, 0.5, 0.0, 0.0, -1.0]])  # t = (1, -2), M = [[0.5, 0], [0, -1]]
     e = R.affine_field(theta, 5, 9)
     assert torch.allclose(e[0, 2, 4], torch.tensor([1.0, -2.0]))  # the centre moves by t
@@ -158,8 +158,11 @@ def test_affine_field_and_shift_images():
     img[0, 5, 7] = torch.tensor([1.0, 2.0])
     shift = torch.zeros(1, 16, 16, 2)
     shift[..., 0], shift[..., 1] = 2.0, -1.0  # out[p] = img[p + (2, -1)]: the dot moves left 2, down 1
-    out = R.shift_images(img, shift)
+    out = P.warp_images(img, shift, "zeros")
     assert torch.allclose(out[0, 6, 5], torch.tensor([1.0, 2.0])) and float(out.abs().sum()) == pytest.approx(3.0)
+    ones = torch.ones(1, 16, 16, 1)
+    assert float(P.warp_images(ones, shift, "zeros")[0, 4:, -2:].abs().max()) == 0.0  # nothing comes from outside
+    assert torch.allclose(P.warp_images(ones, shift), ones)  # the perturbation's default repeats the border
 
 
 def test_register_views_undoes_an_affine_warp_of_all_but_the_start_view(case):
@@ -170,7 +173,7 @@ def test_register_views_undoes_an_affine_warp_of_all_but_the_start_view(case):
     true = torch.zeros(6, 6)
     true[1:, :2] = torch.tensor([[1.5, -1.0], [-2.0, 0.5], [0.8, 1.2], [-1.0, -1.5], [2.0, 0.0]])
     true[1:, 2] = torch.linspace(-0.8, 0.8, 5)  # and a little scale along the columns
-    moved = R.shift_images(img, R.affine_field(true, RES, RES))  # target(q) = render(q + e(q))
+    moved = P.warp_images(img, R.affine_field(true, RES, RES), "zeros")  # target(q) = render(q + e(q))
     before = img.clone()
     got = R.register_views(img, moved, max_px=4.0)
     assert torch.equal(img, before)
@@ -236,7 +239,7 @@ def test_refine_registers_a_view_that_disagrees_by_a_shift(case):
     n, m = case["normals"], case["masks"]
     theta = torch.zeros(6, 6)
     theta[2, 1] = 2.0
-    img = R.shift_images(torch.cat([n * m[..., None], m[..., None]], -1), R.affine_field(theta, RES, RES))
+    img = P.warp_images(torch.cat([n * m[..., None], m[..., None]], -1), R.affine_field(theta, RES, RES), "zeros")
     targets = RefineTargets(torch.nn.functional.normalize(img[..., :3], dim=-1, eps=1e-12), img[..., 3].clamp(0, 1))
     vc, fc = _ellipsoid(3)
     log = refine_mesh(vc, fc, targets, case["rig"], _short(register_at=(0.5, 0.75)))[2]

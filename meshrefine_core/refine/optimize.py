@@ -29,7 +29,7 @@ from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses
 from .params import RefineParams
-from .perturb import REFERENCE_RESOLUTION  # robustness lengths are in pixels of a view this size, scaled
+from .perturb import REFERENCE_RESOLUTION, warp_images  # robustness lengths are in pixels of a view this size, scaled
 from .region import (
     BorderDistance,
     border_points,
@@ -50,7 +50,6 @@ from .robust import (
     resample,
     residual_weights,
     rotation_degrees,
-    shift_images,
 )
 from .targets import RefineTargets
 from .views import ViewRenderer
@@ -86,6 +85,11 @@ def lr_scale_at(p: RefineParams, it: int) -> float:
         return 1.0
     x = min(1.0, (it - start) / max(1.0, p.iters - start))
     return p.lr_final + (1.0 - p.lr_final) * 0.5 * (1.0 + math.cos(math.pi * x))
+
+
+def _product(a: torch.Tensor | None, b: torch.Tensor | None) -> torch.Tensor | None:
+    """a·b of two optional weight images (None: all 1)."""
+    return b if a is None else a if b is None else a * b
 
 
 def visibility_scale(normals: torch.Tensor, view_dirs: torch.Tensor, strength: float) -> torch.Tensor:
@@ -253,10 +257,10 @@ def refine_mesh(
             channels=(0, 1, 2, 3) if p.register_normals else (3,),
         )
         e = affine_field(theta, r, r)
-        moved = shift_images(img, e)
+        moved = warp_images(img, e, "zeros")
         m = moved[..., 3].clamp(0.0, 1.0)
         n = torch.nn.functional.normalize(moved[..., :3], dim=-1, eps=1e-12)
-        tr = None if base_trust is None else shift_images(base_trust[..., None] - 1.0, e)[..., 0] + 1.0
+        tr = None if base_trust is None else warp_images(base_trust[..., None] - 1.0, e, "zeros")[..., 0] + 1.0
         fg = base.masks > 0.5
         record.setdefault("registration_px", []).append(
             [round(float(e[i][fg[i]].norm(dim=-1).mean()) if fg[i].any() else 0.0, 3) for i in range(len(e))]
@@ -294,7 +298,7 @@ def refine_mesh(
             opt.params = replace(opt.params, edge_len_lims=(floor_for(res), hi))
         if it in reg_steps:
             targets, trust = registered()
-            weights = trust if irls_w is None else (irls_w if trust is None else trust * irls_w)
+            weights = _product(trust, irls_w)
             images, weighted = {}, {}
         if p.align_normals and (it == 0 or it == switch or it in reg_steps):
             targets, images, weighted = aligned(targets, it), {}, {}
@@ -304,7 +308,7 @@ def refine_mesh(
             with torch.no_grad():  # the current residual, all six views at full resolution
                 now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)
                 irls_w = residual_weights(now, targets.image(full_res), p.irls_scale)
-            weights, weighted = (irls_w if trust is None else trust * irls_w), {}
+            weights, weighted = _product(trust, irls_w), {}
         if res not in images:
             images = {res: targets.image(res)}  # keep only the current resolution's targets
             target_box = {res: foreground_box(images[res].abs().sum(-1))}
@@ -338,7 +342,7 @@ def refine_mesh(
         if region is not None:  # only where the region is visible (or its silhouette may grow to)
             bg = bg if views is None else bg.index_select(0, views)
             w_reg = pixel_weights(renderer.last_attribute, renderer.last_covered, bg[:, r0:r1, c0:c1])
-            w_pix = w_reg if w_pix is None else w_pix * w_reg
+            w_pix = _product(w_pix, w_reg)
         if p.warp_blur_px > 0 and res == full_res:
             sigma = p.warp_blur_px * res / REFERENCE_RESOLUTION
             if w_pix is not None:  # weigh before the blur

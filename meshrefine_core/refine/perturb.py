@@ -401,15 +401,16 @@ def displacement(
     return fine.permute(0, 2, 3, 1).contiguous(), amp
 
 
-def warp_images(images: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+def warp_images(images: torch.Tensor, disp: torch.Tensor, padding: str = "border") -> torch.Tensor:
     """(N, H, W, C) images resampled bilinearly at pixel + ``disp`` ((N, H, W, 2) pixels, column and
-    row): ``out[p] = images[p + disp[p]]``, the border repeated outside."""
+    row): ``out[p] = images[p + disp[p]]``; outside, the border repeated (``padding`` "border") or
+    zeros ("zeros": a registered view must not repeat an edge pixel of its mask). Differentiable."""
     n, h, w, _ = images.shape
     cols, rows = _pixel_grid(h, w, images.device)
     x = (2.0 * (cols + disp[..., 0]) + 1.0) / w - 1.0
     y = (2.0 * (rows + disp[..., 1]) + 1.0) / h - 1.0
     grid = torch.stack([x, y], -1).to(images)
-    out = tf.grid_sample(images.permute(0, 3, 1, 2), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out = tf.grid_sample(images.permute(0, 3, 1, 2), grid, mode="bilinear", padding_mode=padding, align_corners=False)
     return out.permute(0, 2, 3, 1)
 
 

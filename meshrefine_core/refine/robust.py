@@ -32,7 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as tf
 
-from .perturb import REFERENCE_RESOLUTION, dilate
+from .perturb import REFERENCE_RESOLUTION, dilate, warp_images
 
 
 def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
@@ -293,20 +293,6 @@ def affine_field(theta: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return theta[:, None, None, :2] + torch.einsum("bij,hwj->bhwi", m, u)
 
 
-def shift_images(images: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
-    """(B, H, W, C) ``images`` resampled bilinearly at pixel + ``disp`` (B, H, W, 2), zeros outside."""
-    b, h, w, _ = images.shape
-    ys = torch.arange(h, dtype=disp.dtype, device=disp.device)
-    xs = torch.arange(w, dtype=disp.dtype, device=disp.device)
-    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-    x = (2.0 * (gx + disp[..., 0]) + 1.0) / w - 1.0
-    y = (2.0 * (gy + disp[..., 1]) + 1.0) / h - 1.0
-    out = tf.grid_sample(
-        images.permute(0, 3, 1, 2), torch.stack([x, y], -1), mode="bilinear", padding_mode="zeros", align_corners=False
-    )
-    return out.permute(0, 2, 3, 1)
-
-
 def register_views(
     pred: torch.Tensor,
     target: torch.Tensor,
@@ -345,7 +331,7 @@ def register_views(
             p, t, k = down(pred.detach(), r), down(tgt.detach(), r), min(r, h) / h
             for _ in range(steps):
                 adam.zero_grad()
-                moved = shift_images(t, affine_field(theta * free * k, t.shape[1], t.shape[2]))
+                moved = warp_images(t, affine_field(theta * free * k, t.shape[1], t.shape[2]), "zeros")
                 if weights is not None:  # [w·T, w] moved: w·T − w·P
                     moved = moved[..., :-1] - moved[..., -1:] * p
                     loss = moved.abs().mean()

@@ -344,6 +344,15 @@ def competition_record(n: int, seconds_alone: float, run: Callable[[], object]) 
     }
 
 
+def fixed_vertices_of(v_c, w, v) -> np.ndarray:
+    """(len(v),) bool: which of the vertices ``v`` are exactly a fixed (weight 0) vertex of the coarse
+    ``v_c`` (a region run keeps those bit for bit)."""
+    fixed = np.asarray(v_c)[np.asarray(w) == 0]
+    if not len(fixed):
+        return np.zeros(len(v), bool)
+    return cKDTree(fixed).query(np.asarray(v), workers=1)[0] == 0
+
+
 def outside_displacement(v_c, f_c, w, v_r) -> dict:
     """The largest distance from a fixed coarse vertex that the manifold repair keeps to the nearest
     result vertex, and how many fixed vertices the repair removed."""
@@ -367,8 +376,7 @@ def region_crossings(v_c, f_c, w, v_r, f_r) -> dict:
 
     vm, fm = make_manifold(v_c, f_c)[:2]
     pairs = self_intersecting_pairs(v_r, f_r)
-    fixed = np.asarray(v_c)[np.asarray(w) == 0]
-    kept = cKDTree(fixed).query(v_r, workers=1)[0] == 0 if len(fixed) else np.zeros(len(v_r), bool)
+    kept = fixed_vertices_of(v_c, w, v_r)
     new = ~kept[np.asarray(f_r)[pairs]].all(2).all(1) if len(pairs) else np.zeros(0, bool)
     return {
         "coarse": int(len(self_intersecting_pairs(v_c, f_c))),
@@ -414,7 +422,7 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
     border = border_points(v_c, f_c, w == 0)
     if not len(border):
         return {}
-    tree, fixed = cKDTree(border), cKDTree(np.asarray(v_c)[w == 0])
+    tree = cKDTree(border)
     curve = cKDTree(border_curve(v_c, f_c, w)) if box is not None else None
     out = {}
     for name, (v, f) in meshes.items():
@@ -422,7 +430,7 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
         e = m.face_adjacency_edges
         mid = 0.5 * (m.vertices[e[:, 0]] + m.vertices[e[:, 1]])
         zone = tree.query(mid, workers=1)[0] <= max(width, 1e-9)
-        kept = fixed.query(m.vertices, workers=1)[0] == 0  # the coarse input's own fixed vertices
+        kept = fixed_vertices_of(v_c, w, m.vertices)  # the coarse input's own fixed vertices
         moved = ~(kept[e[:, 0]] & kept[e[:, 1]])
         ang = np.degrees(m.face_adjacency_angles)
         rec = {key: _angle_stats(ang[sel]) for key, sel in (("all", zone), ("moved", zone & moved))}
