@@ -191,6 +191,7 @@ def test_params_switch_the_options():
     assert p.consistency and p.sil_band_px == 4 and p.align_normals
     assert p.irls_every == 0 and p.warp_blur_px == 0
     assert p.register_at == (0.5, 0.625, 0.75, 0.875) and not p.register_normals
+    assert p.despeckle_deg == 20 and RefineParams.from_params({"despeckle_deg": 0}).despeckle_deg == 0
     assert RefineParams.from_params({"register_at": []}).register_at == ()  # off
     with pytest.raises(InputError, match="refine.register_at"):
         RefineParams.from_params({"register_at": [0.5, 1.0]})  # fractions of the steps, inside (0, 1)
@@ -250,3 +251,54 @@ def test_refine_registers_a_view_that_disagrees_by_a_shift(case):
     others = max(px[-1][i] for i in (1, 3, 4, 5))
     assert px[0][2] < px[-1][2] < 2.5 and px[-1][2] > 1.0 and px[-1][2] > 2 * others, px
     assert "registration_px" not in refine_mesh(vc, fc, targets, case["rig"], _short(iters=20, register_at=[]))[2][-1]
+
+
+def test_speckles_find_lone_wrong_normals_and_fill_them_from_their_neighbours(case):
+    n, m = case["normals"], case["masks"]
+    fg = m > 0.5
+    clean = R.speckles(n, m, 20.0)
+    assert float(clean.sum()) / float(fg.sum()) < 0.002  # a smooth shape's own normals are not lone
+    noisy_t, faults = RefineTargets(n, m).with_faults("noise", 3)
+    noisy = faults[0].regions
+    got = R.speckles(noisy_t.normals, noisy_t.masks, 20.0)
+    recall = float((got & noisy).sum()) / float(noisy.sum())
+    false = float((got & ~noisy).sum()) / float(fg.sum())
+    assert recall > 0.8 and false < 0.005, (recall, false)  # measured at 128²: see docs/refine.md
+
+    def err(x):
+        return float(torch.rad2deg(torch.acos((x * n).sum(-1).clamp(-1, 1)))[fg].mean())
+
+    before = noisy_t.normals.clone()
+    filled = R.fill_speckles(noisy_t.normals, noisy_t.masks, got)
+    assert torch.equal(noisy_t.normals, before)  # a new tensor
+    assert err(filled) < 0.25 * err(noisy_t.normals), (err(filled), err(noisy_t.normals))
+    assert torch.allclose(filled.norm(dim=-1)[fg], torch.ones(()), atol=1e-5)
+    assert torch.equal(filled[~got], noisy_t.normals[~got])  # only the flagged pixels change
+
+
+def test_a_crease_and_an_outline_are_not_speckles():
+    # two planes meeting at 90° down the middle of a square mask, and a one-pixel-wide line: every
+    # pixel has neighbours on its own side or along the line
+    n = torch.zeros(6, 16, 16, 3)
+    n[..., :8, :] = torch.tensor([0.0, 0.0, -1.0])
+    n[..., 8:, :] = torch.tensor([-1.0, 0.0, 0.0])
+    m = torch.zeros(6, 16, 16)
+    m[:, 2:14, 2:14] = 1.0
+    m[:, 8, 14:16] = 1.0  # a thin line sticking out of the square, facing another way
+    n[:, 8, 14:16] = torch.tensor([0.0, -0.6, -0.8])
+    assert not bool(R.speckles(n, m, 20.0).any())
+    n2 = n.clone()
+    n2[0, 5, 5] = torch.tensor([0.0, 1.0, 0.0])  # one lone wrong pixel
+    assert R.speckles(n2, m, 20.0).nonzero().tolist() == [[0, 5, 5]]
+    assert torch.allclose(R.fill_speckles(n2, m, R.speckles(n2, m, 20.0))[0, 5, 5], torch.tensor([0.0, 0.0, -1.0]))
+
+
+def test_refine_fills_lone_wrong_normals_and_records_their_share(case):
+    targets, faults = RefineTargets(case["normals"], case["masks"]).with_faults("noise", 1)
+    vc, fc = _ellipsoid(3)
+    log = refine_mesh(vc, fc, targets, case["rig"], _short(iters=10))[2]
+    share, noisy = log[-1]["speckles"], faults[0].areas  # each view's noisy share of its mask, ~0.1
+    assert all(0.75 * a < s <= a for s, a in zip(share, noisy)), (share, noisy)
+    clean = refine_mesh(vc, fc, RefineTargets(case["normals"], case["masks"]), case["rig"], _short(iters=10))[2]
+    assert max(clean[-1]["speckles"]) < 0.002
+    assert "speckles" not in refine_mesh(vc, fc, targets, case["rig"], _short(iters=10, despeckle_deg=0))[2][-1]

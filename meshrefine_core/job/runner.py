@@ -138,8 +138,9 @@ for _s in [
         # (region.npy) the stage composites stage 3's targets from the coarse mesh's renders
         optional_inputs=["cameras.json", "region.npy", "coarse.ply", *_views("normal", "render")],
         param_keys=["models"],
-        # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette
-        version="3",
+        # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette;
+        # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's)
+        version="4",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -155,8 +156,10 @@ for _s in [
         # 2: robust weights (consistency, silhouette band, normal alignment) on by default;
         # 3: the final untangle runs up to 200 rounds, until no faces cross or it stalls;
         # 4: a missing mask part may reach past the coarse silhouette (refine.consistency_grow_px);
-        # 5: each view but the start view registered to the mesh by an affine map (refine.register_at)
-        version="5",
+        # 5: each view but the start view registered to the mesh by an affine map (refine.register_at);
+        # 6: lone wrong normals of the targets filled in from their neighbours (refine.despeckle_deg),
+        # and a missing mask part may reach 6 px past the coarse silhouette, not 3
+        version="6",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

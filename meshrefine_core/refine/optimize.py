@@ -44,12 +44,14 @@ from .robust import (
     band_weights,
     blur,
     consistency_lengths,
+    fill_speckles,
     mask_consistency,
     normal_rotations,
     register_views,
     resample,
     residual_weights,
     rotation_degrees,
+    speckles,
 )
 from .targets import RefineTargets
 from .views import ViewRenderer
@@ -128,6 +130,18 @@ def static_weights(
     return weights, record
 
 
+@torch.no_grad()
+def despeckled(targets: RefineTargets, max_deg: float) -> tuple[RefineTargets, list[float]]:
+    """``targets`` with their isolated wrong normals filled in (``despeckle_deg``, refine/robust.py
+    ``speckles``), and per view the share of its foreground that was."""
+    flagged = speckles(targets.normals, targets.masks, max_deg)
+    fg = (targets.masks > 0.5).flatten(1).sum(1).clamp_min(1)
+    share = (flagged.flatten(1).sum(1) / fg).tolist()
+    return RefineTargets(fill_speckles(targets.normals, targets.masks, flagged), targets.masks), [
+        round(x, 4) for x in share
+    ]
+
+
 def refine_mesh(
     verts,
     faces,
@@ -171,6 +185,9 @@ def refine_mesh(
     v0 = torch.as_tensor(vm, dtype=torch.float32, device=dev)
     f0 = torch.as_tensor(fm, dtype=torch.int64, device=dev)
     targets = targets.to(dev)
+    speckle_share = None
+    if p.despeckle_deg > 0:
+        targets, speckle_share = despeckled(targets, p.despeckle_deg)
     gen = torch.Generator().manual_seed(int(p.seed))
     renderer = ViewRenderer(rig, dev)
     full_res = int(p.resolution or targets.resolution)
@@ -225,6 +242,8 @@ def refine_mesh(
     if repair.changed:
         log.append({"step": 0, "repair": asdict(repair)})
     record: dict = {"consistency": trust_log} if trust_log else {}  # goes into the last log row
+    if speckle_share is not None:
+        record["speckles"] = speckle_share
     switch = next((i for i in range(1, p.iters) if res_at(i) != res_at(0)), 0)
 
     def aligned(tg: RefineTargets, step: int) -> RefineTargets:

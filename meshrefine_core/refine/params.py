@@ -70,7 +70,7 @@ class RefineParams(Params):
     consistency_inset_px: int = bounded(3, 0, 64)
     #: ... and a missing part may reach this many pixels (of a 256² view) beyond the coarse
     #: silhouette, inside the other views' hull (the coarse mesh draws limbs thinner than they are)
-    consistency_grow_px: int = bounded(3, 0, 64)
+    consistency_grow_px: int = bounded(6, 0, 64)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)
     sil_band_px: float = bounded(4.0, 0, 1000)
@@ -84,6 +84,10 @@ class RefineParams(Params):
     #: (least squares over the foreground, refine/robust.py ``normal_rotations``): the coarse mesh's
     #: at the start, the current mesh's at the switch to full resolution
     align_normals: bool = True
+    #: isolated wrong normals: a target pixel more than this many degrees from the normal of every
+    #: foreground neighbour is filled in from its neighbours at the start (refine/robust.py
+    #: ``speckles``: a generator's normal maps have lone wrong pixels; 0: off)
+    despeckle_deg: float = bounded(20.0, 0, 180)
     #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
     #: 256² view) during the full-resolution steps (0: off)
     warp_blur_px: float = bounded(0.0, 0, 16)

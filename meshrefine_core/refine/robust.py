@@ -17,6 +17,8 @@ so the loss and its compiled kernel are unchanged. Which are on is :class:`Refin
   less the farther it is from the coarse silhouette's outline;
 - :func:`residual_weights` — iteratively reweighted: per-pixel (Cauchy) and per-view confidence
   from the current residual;
+- :func:`speckles`, :func:`fill_speckles` — isolated wrong normals found and filled in from their
+  neighbours (the targets themselves, not a weight);
 - :func:`blur` — a Gaussian low-pass of both images (a warp of a few pixels costs less).
 
 All are pure: new tensors, inputs untouched, no gradients (the weights are constants of the loss).
@@ -222,6 +224,57 @@ def residual_weights(
     return pixel * view[:, None, None]
 
 
+# --------------------------------------------------------------------------- isolated wrong normals
+_NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+
+
+def _shifted(x: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+    """(B, H, W, ...) ``x`` seen from each pixel's neighbour at (dy, dx); zeros past the border."""
+    h, w = x.shape[1:3]
+    out = torch.zeros_like(x)
+    out[:, max(0, -dy) : h - max(0, dy), max(0, -dx) : w - max(0, dx)] = x[
+        :, max(0, dy) : h - max(0, -dy), max(0, dx) : w - max(0, -dx)
+    ]
+    return out
+
+
+@torch.no_grad()
+def speckles(normals: torch.Tensor, masks: torch.Tensor, max_deg: float, min_neighbours: int = 3) -> torch.Tensor:
+    """(6, H, W) bool: foreground pixels whose normal is more than ``max_deg`` from the normal of
+    every one of their foreground 8-neighbours (at least ``min_neighbours`` of them).
+
+    A generator's normal maps have isolated wrong pixels (perturb.py's ``noise``); a true normal
+    map is smooth or creased, and a pixel on a crease or an outline has neighbours on its own side
+    or along it, so it is never alone. ``normals`` (6, H, W, 3) unit, ``masks`` (6, H, W)."""
+    fg = masks > 0.5
+    best = torch.full(fg.shape, -2.0, dtype=normals.dtype, device=normals.device)
+    count = torch.zeros(fg.shape, dtype=torch.int32, device=normals.device)
+    for dy, dx in _NEIGHBOURS:
+        nb, nb_fg = _shifted(normals, dy, dx), _shifted(fg, dy, dx)
+        best = torch.where(nb_fg, torch.maximum(best, (normals * nb).sum(-1)), best)
+        count += nb_fg.int()
+    return fg & (count >= min_neighbours) & (best < math.cos(math.radians(max_deg)))
+
+
+@torch.no_grad()
+def fill_speckles(normals: torch.Tensor, masks: torch.Tensor, flagged: torch.Tensor, rounds: int = 4) -> torch.Tensor:
+    """(6, H, W, 3) ``normals`` with each ``flagged`` pixel replaced by the normalised mean of its
+    foreground 8-neighbours that are not flagged (a flagged cluster fills from its rim, ``rounds``
+    times at most; what is left keeps its normal). New tensor; the input is untouched."""
+    out, bad, fg = normals.clone(), flagged.clone(), masks > 0.5
+    for _ in range(rounds):
+        if not bool(bad.any()):
+            break
+        good = (fg & ~bad).to(out.dtype)[..., None]
+        total = torch.zeros_like(out)
+        for dy, dx in _NEIGHBOURS:
+            total += _shifted(out * good, dy, dx)
+        fill = bad & (total.norm(dim=-1) > 1e-6)
+        out = torch.where(fill[..., None], tf.normalize(total, dim=-1, eps=1e-12), out)
+        bad = bad & ~fill
+    return out
+
+
 # --------------------------------------------------------------------------- per-view normal rotation
 @torch.no_grad()
 def normal_rotations(pred: torch.Tensor, target: torch.Tensor, inset_px: int = 2) -> torch.Tensor:
@@ -333,8 +386,7 @@ def register_views(
                 adam.zero_grad()
                 moved = warp_images(t, affine_field(theta * free * k, t.shape[1], t.shape[2]), "zeros")
                 if weights is not None:  # [w·T, w] moved: w·T − w·P
-                    moved = moved[..., :-1] - moved[..., -1:] * p
-                    loss = moved.abs().mean()
+                    loss = (moved[..., :-1] - moved[..., -1:] * p).abs().mean()
                 else:
                     loss = (moved - p).abs().mean()
                 loss.backward()

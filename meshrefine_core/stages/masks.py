@@ -71,7 +71,7 @@ class MaskParams(Params):
     #: the consistency check's lengths in pixels of a 256² view (refine/robust.py mask_consistency)
     consistency_tolerance_px: int = bounded(1, 0, 64)
     consistency_inset_px: int = bounded(3, 0, 64)
-    consistency_grow_px: int = bounded(3, 0, 64)
+    consistency_grow_px: int = bounded(6, 0, 64)
     #: with a region: the band (units of the bbox diagonal) over which the composited targets blend
     #: from the generated views to the coarse renders (as refine.region_falloff blends the steps)
     region_falloff: float = bounded(0.05, 0, 1)

@@ -189,7 +189,14 @@ def fault_test(faults, rig: CameraRig, grow_px: int = 3) -> Callable[[np.ndarray
 
 
 #: what stage 3's last log row says about its robust options (refine/optimize.py), copied into the row
-ROBUST_RECORD = ("consistency", "normal_rotation_deg", "registration_px", "self_intersections", "after_untangle")
+ROBUST_RECORD = (
+    "consistency",
+    "speckles",
+    "normal_rotation_deg",
+    "registration_px",
+    "self_intersections",
+    "after_untangle",
+)
 
 
 def bench_one(

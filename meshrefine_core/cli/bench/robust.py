@@ -28,7 +28,13 @@ TARGETS = ("clean", "warp", "rotate", "noise", "mask-drop", "mask-blob", "all")
 
 #: the variants: RefineParams fields set on top of the defaults
 VARIANTS: dict[str, dict] = {
-    "before": {"consistency": False, "sil_band_px": 0.0, "align_normals": False, "register_at": []},
+    "before": {
+        "consistency": False,
+        "sil_band_px": 0.0,
+        "align_normals": False,
+        "register_at": [],
+        "despeckle_deg": 0.0,
+    },
     "after": {},
 }
 
