@@ -261,9 +261,11 @@ def test_speckles_find_lone_wrong_normals_and_fill_them_from_their_neighbours(ca
     noisy_t, faults = RefineTargets(n, m).with_faults("noise", 3)
     noisy = faults[0].regions
     got = R.speckles(noisy_t.normals, noisy_t.masks, 20.0)
-    recall = float((got & noisy).sum()) / float(noisy.sum())
+    inner = R.erode(fg, 1)  # all 8 neighbours foreground: the outline's pixels are not tested
+    recall = float((got & noisy & inner).sum()) / float((noisy & inner).sum())
     false = float((got & ~noisy).sum()) / float(fg.sum())
-    assert recall > 0.8 and false < 0.005, (recall, false)  # measured at 128²: see docs/refine.md
+    assert recall > 0.8 and false < 0.005, (recall, false)  # measured at 128²: 0.87, 0
+    assert not bool((got & ~inner).any())
 
     def err(x):
         return float(torch.rad2deg(torch.acos((x * n).sum(-1).clamp(-1, 1)))[fg].mean())

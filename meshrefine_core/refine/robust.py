@@ -239,13 +239,17 @@ def _shifted(x: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def speckles(normals: torch.Tensor, masks: torch.Tensor, max_deg: float, min_neighbours: int = 3) -> torch.Tensor:
+def speckles(normals: torch.Tensor, masks: torch.Tensor, max_deg: float, min_neighbours: int = 8) -> torch.Tensor:
     """(6, H, W) bool: foreground pixels whose normal is more than ``max_deg`` from the normal of
-    every one of their foreground 8-neighbours (at least ``min_neighbours`` of them).
+    every one of their foreground 8-neighbours (at least ``min_neighbours`` of them: by default
+    interior pixels only).
 
     A generator's normal maps have isolated wrong pixels (perturb.py's ``noise``); a true normal
-    map is smooth or creased, and a pixel on a crease or an outline has neighbours on its own side
-    or along it, so it is never alone. ``normals`` (6, H, W, 3) unit, ``masks`` (6, H, W)."""
+    map is smooth or creased, and a pixel on a crease has neighbours on its own side or along it,
+    so it is never alone. At the outline the true normal turns fast (it grazes), and a pixel at a
+    corner or a thin tip can differ from all its few neighbours: filling those in cost the cow
+    (docs/refine.md, "Lone wrong normals"), so they are not tested. ``normals`` (6, H, W, 3) unit,
+    ``masks`` (6, H, W)."""
     fg = masks > 0.5
     best = torch.full(fg.shape, -2.0, dtype=normals.dtype, device=normals.device)
     count = torch.zeros(fg.shape, dtype=torch.int32, device=normals.device)
