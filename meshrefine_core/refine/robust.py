@@ -6,7 +6,8 @@ below turns the targets (and what else stage 3 knows: the rig, the coarse mesh's
 current renders) into per-view, per-pixel weights in [0, 1], ``(6, H, W)``; :func:`optimize.refine_mesh`
 multiplies both images of the loss by their product (a weighted L1: w·|p − t| = |w·p − w·t|),
 so the loss and its compiled kernel are unchanged. Which are on is :class:`RefineParams`'s
-``consistency``, ``sil_band_px``, ``irls_every`` and ``warp_blur_px`` (docs/refine.md,
+``consistency``, ``sil_band_px``, ``irls_every``, ``warp_blur_px``, ``despeckle_deg`` and
+``register_at`` (docs/refine.md,
 "Robustness to faulty views").
 
 - :func:`mask_consistency` — cross-view consistency of the masks: a mask pixel of view i is
