@@ -241,3 +241,13 @@ def test_addon_names_the_distrusted_views(tmp_path):
     assert sorted(got["show"]) == got["images"]  # every image sheet has its Show item, the checks too
     assert got["files"] == [f"multiview/consistency_{i:02d}.png" for i in range(6)]
     assert all(job.path(f).exists() for f in got["files"])
+
+
+def test_the_consistency_record_uses_stage_3s_lengths():
+    # the masks stage reports which view stage 3 will distrust: the same check with the same lengths
+    # (MaskParams keeps its own copy so that importing the stage does not import torch)
+    from meshrefine_core.refine import RefineParams
+
+    m, r = MaskParams(), RefineParams()
+    for name in ("consistency_tolerance_px", "consistency_inset_px", "consistency_grow_px"):
+        assert getattr(m, name) == getattr(r, name), name

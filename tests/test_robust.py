@@ -279,8 +279,9 @@ def test_speckles_find_lone_wrong_normals_and_fill_them_from_their_neighbours(ca
 
 
 def test_a_crease_and_an_outline_are_not_speckles():
-    # two planes meeting at 90° down the middle of a square mask, and a one-pixel-wide line: every
-    # pixel has neighbours on its own side or along the line
+    # two planes meeting at 90° down the middle of a square mask: every interior pixel has
+    # neighbours on its own side; and a one-pixel-wide line facing another way, whose pixels have
+    # neighbours along it even when outline pixels are tested (min_neighbours=3)
     n = torch.zeros(6, 16, 16, 3)
     n[..., :8, :] = torch.tensor([0.0, 0.0, -1.0])
     n[..., 8:, :] = torch.tensor([-1.0, 0.0, 0.0])
@@ -289,6 +290,13 @@ def test_a_crease_and_an_outline_are_not_speckles():
     m[:, 8, 14:16] = 1.0  # a thin line sticking out of the square, facing another way
     n[:, 8, 14:16] = torch.tensor([0.0, -0.6, -0.8])
     assert not bool(R.speckles(n, m, 20.0).any())
+    assert not bool(R.speckles(n, m, 20.0, min_neighbours=3).any())
+    # a corner pixel (3 foreground neighbours) that differs from all of them: an outline pixel is
+    # not tested by default (the true normal turns fast there), only when asked to
+    corner = n.clone()
+    corner[0, 2, 2] = torch.tensor([0.0, 1.0, 0.0])
+    assert not bool(R.speckles(corner, m, 20.0).any())
+    assert R.speckles(corner, m, 20.0, min_neighbours=3).nonzero().tolist() == [[0, 2, 2]]
     n2 = n.clone()
     n2[0, 5, 5] = torch.tensor([0.0, 1.0, 0.0])  # one lone wrong pixel
     assert R.speckles(n2, m, 20.0).nonzero().tolist() == [[0, 5, 5]]
