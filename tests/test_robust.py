@@ -83,6 +83,40 @@ def test_grow_finds_a_dropped_part_beyond_a_thinner_coarse_silhouette(case, seed
     assert bool((clean.weights == 1).all())  # consistent masks: nothing is missing, grown or not
 
 
+def _body_and_leg(leg_radius: float):
+    body = trimesh.creation.icosphere(3)
+    body.vertices = np.asarray(body.vertices) * (0.3, 0.2, 0.15) + (0.0, 0.0, 0.1)
+    leg = trimesh.creation.cylinder(radius=leg_radius, height=0.4, sections=24)
+    leg.apply_translation((0.15, 0.0, -0.12))
+    return body, leg
+
+
+def test_a_dropped_leg_is_found_whole_though_the_coarse_leg_is_too_thin_for_a_core():
+    """The cow's decimated legs are too thin to hold a core inset from their outline, so only the top
+    of a leg SAM dropped used to be found; the core now floods down the coarse leg."""
+    body, leg = _body_and_leg(0.03)
+    truth = trimesh.util.concatenate([body, leg])
+    rig = CameraRig.fit(truth.vertices)
+    normals, masks = render_targets(truth.vertices, truth.faces, rig, RES)
+    coarse_mesh = trimesh.util.concatenate(_body_and_leg(0.012))
+    coarse = render_targets(coarse_mesh.vertices, coarse_mesh.faces, rig, RES)[1]
+    leg_only = render_targets(leg.vertices, leg.faces, rig, RES)[1] > 0.5
+    view = 2
+    dropped = (masks[view] > 0.5) & R.dilate(leg_only[view], 4)  # the leg and a little of the body
+    below = dropped & ~R.dilate(render_targets(body.vertices, body.faces, rig, RES)[1][view] > 0.5, 8)
+    assert int(below.sum()) > 50  # the case: a long part of the leg lies well away from the body
+    out = masks.clone()
+    out[view][dropped] = 0.0
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    c = R.mask_consistency(out, mvp, rig.ortho_scale, coarse, 0, 1, 2, grow_px=3)
+    assert float(c.missing[view][below].float().mean()) > 0.85  # down to the tip (the old rule: 0)
+    assert float(c.missing[view][dropped].float().mean()) > 0.85
+    assert int((c.missing[view] & ~dropped).sum()) < 0.25 * int(dropped.sum())  # no leak into the background
+    assert bool((c.missing[torch.arange(6) != view] == 0).all())
+    clean = R.mask_consistency(masks, mvp, rig.ortho_scale, coarse, 0, 1, 2, grow_px=3)
+    assert not bool(clean.missing.any())  # nothing dropped: nothing missing
+
+
 def test_shares_name_the_faulty_view(case):
     out = P.perturb(case["normals"], case["masks"], "mask-blob", 0)
     (view,) = out.faults[0].views

@@ -139,8 +139,9 @@ for _s in [
         optional_inputs=["cameras.json", "region.npy", "coarse.ply", *_views("normal", "render")],
         param_keys=["models"],
         # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette;
-        # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's)
-        version="4",
+        # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's);
+        # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core)
+        version="5",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -158,8 +159,9 @@ for _s in [
         # 4: a missing mask part may reach past the coarse silhouette (refine.consistency_grow_px);
         # 5: each view but the start view registered to the mesh by an affine map (refine.register_at);
         # 6: lone wrong normals of the targets filled in from their neighbours (refine.despeckle_deg),
-        # and a missing mask part may reach 6 px past the coarse silhouette, not 3
-        version="6",
+        # and a missing mask part may reach 6 px past the coarse silhouette, not 3;
+        # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood)
+        version="7",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

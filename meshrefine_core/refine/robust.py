@@ -43,6 +43,16 @@ def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
     return ~dilate(~region, radius) if radius > 0 else region.clone()
 
 
+def flood(seed: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """(..., H, W) bool: ``seed`` and every pixel of ``region`` 8-connected to it through ``region``,
+    image by image (scipy's ``binary_propagation``)."""
+    from scipy.ndimage import binary_propagation
+
+    s, r = seed.reshape(-1, *seed.shape[-2:]).cpu().numpy(), region.reshape(-1, *region.shape[-2:]).cpu().numpy()
+    out = np.stack([binary_propagation(a, structure=np.ones((3, 3), bool), mask=a | b) for a, b in zip(s, r)])
+    return torch.as_tensor(out, device=seed.device).reshape(seed.shape)
+
+
 # --------------------------------------------------------------------------- visual hull
 def slice_columns(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
     """(B, grid²) image column of each point of a ``grid``² lattice filling the frame's square in the
@@ -139,7 +149,11 @@ def mask_consistency(
     check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
     With ``grow_px`` > 0 a missing part may also reach up to that many pixels beyond the coarse
     silhouette, inside the other views' hull (grown from the core pixel by pixel through background
-    the hull covers): a limb the coarse mesh draws thinner than the truth is still found whole.
+    the hull covers): a limb the coarse mesh draws thinner than the truth is still found whole. Before
+    that, the core floods the background that the hull covers and the coarse silhouette covers by more
+    than a pixel, however far: a dropped leg whose coarse leg is too thin to hold a core of its own is
+    reached from the body (the pixel kept from the coarse outline stops the flood along the thin band
+    where a coarse outline lies just outside the true one).
     """
     fg = masks > 0.5
     hull = others_hull(masks, mvp, ortho_scale, grid)
@@ -150,7 +164,7 @@ def mask_consistency(
         missing = dilate(core, 2 * inset_px) & ~fg & coarse
         if grow_px > 0:  # also past the coarse silhouette, through background the other views' hull covers
             allowed = ~fg & hull & dilate(coarse, grow_px)
-            grown = core & allowed
+            grown = flood(core & allowed, ~fg & hull & erode(coarse, 1))
             for _ in range(2 * inset_px + grow_px):
                 grown = dilate(grown, 1) & allowed
             missing |= grown
