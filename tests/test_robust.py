@@ -84,8 +84,8 @@ def test_grow_finds_a_dropped_part_beyond_a_thinner_coarse_silhouette(case, seed
 
 
 def _body_and_leg(leg_radius: float):
-    body = trimesh.creation.icosphere(3)
-    body.vertices = np.asarray(body.vertices) * (0.3, 0.2, 0.15) + (0.0, 0.0, 0.1)
+    v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
+    body = trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)
     leg = trimesh.creation.cylinder(radius=leg_radius, height=0.4, sections=24)
     leg.apply_translation((0.15, 0.0, -0.12))
     return body, leg
