@@ -3,9 +3,10 @@
 ``python bench/region_figure.py [MESH] [--box X0,Y0,Z0,X1,Y1,Z1] [--iters N] [--views 0,2] [--out PNG]``:
 the benchmark's protocol (``meshrefine_core/cli/bench/refine.py``, clean targets) with the region
 of ``bench refine --region box:...`` (the coarse vertices inside the box); refines the whole mesh
-and the region alone, and writes one row per view: the coarse input, the region run, the whole run,
-the ground truth, each the view's normal render cropped to the object, the region's outline (the
-coarse faces with every corner inside) red. Default: the bunny's ears, the box of docs/refine.md.
+and the region alone (on the composited targets a job's stage 3 fits: ``composited_targets``), and
+writes one row per view: the coarse input, the region run, the whole run, the ground truth, each the
+view's normal render cropped to the object, the region's outline (the coarse faces with every corner
+inside) red. Default: the bunny's ears, the box of docs/refine.md.
 """
 
 from __future__ import annotations
@@ -23,7 +24,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from robust_figure import sheet_row, tile, write_sheet  # noqa: E402
 
-from meshrefine_core.cli.bench.refine import decimate_coarse, load_ground_truth, surface_metrics  # noqa: E402
+from meshrefine_core.cli.bench.refine import (  # noqa: E402
+    composited_targets,
+    decimate_coarse,
+    load_ground_truth,
+    surface_metrics,
+)
 from meshrefine_core.job.cameras import CameraRig  # noqa: E402
 from meshrefine_core.mesh.region import box_weights  # noqa: E402
 from meshrefine_core.refine import RefineParams, RefineTargets, refine_mesh, render_targets  # noqa: E402
@@ -46,7 +52,8 @@ def main(argv=None) -> int:
     w = box_weights(vc, box)
     p = RefineParams.from_params({"iters": args.iters})
     meshes = {"coarse": (vc, fc)}
-    meshes["region"] = refine_mesh(vc, fc, targets, rig, p, region=w)[:2]
+    region_targets, _ = composited_targets(targets, vc, fc, w, rig)  # what a job's stage 3 fits
+    meshes["region"] = refine_mesh(vc, fc, region_targets, rig, p, region=w)[:2]
     meshes["whole"] = refine_mesh(vc, fc, targets, rig, p)[:2]
     meshes["truth"] = (v, f)
     lo, hi = np.asarray(box[:3]), np.asarray(box[3:])

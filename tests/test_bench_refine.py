@@ -59,6 +59,24 @@ def test_bad_meshes_are_failed_rows_and_the_good_one_runs(meshes, tmp_path):
     assert any(line.startswith("good: perturbed targets, warp (views 1,2,3,4,5, area ") for line in lines)
 
 
+def test_region_rows_say_which_targets_the_region_run_fit(meshes):
+    from meshrefine_core.stages.masks import MaskParams
+
+    box = (-1, -1, 0.1, 1, 1, 1)
+    rows = {
+        t: bench_refine([meshes["good"]], iters=2, samples=2000, region=box, region_targets=t, log=lambda m: None)[0]
+        for t in ("composited", "generated")
+    }
+    comp, gen = rows["composited"]["region"], rows["generated"]["region"]
+    assert comp["targets"] == "composited" and comp["blend_width"] == MaskParams().region_falloff
+    assert gen["targets"] == "generated" and gen["blend_width"] is None
+    assert comp["vertices_inside"] == gen["vertices_inside"] > 0
+    assert comp["refined"]["chamfer"] != gen["refined"]["chamfer"]  # the targets differ, so the runs do
+    with pytest.raises(InputError, match="unknown region targets"):
+        bench_refine([meshes["good"]], iters=2, region=box, region_targets="raw", log=lambda m: None)
+    assert build_parser().parse_args(["bench", "refine", "a.obj"]).region_targets == "composited"
+
+
 def test_cli_reports_failures_without_a_traceback_and_writes_the_json(meshes, tmp_path, capsys):
     out = tmp_path / "bench.json"
     code = cli_main(
@@ -178,6 +196,11 @@ def test_band_angles_inner_zone_and_seam_for_a_region():
     assert out["region"]["seam"]["edges"] == seam > 0  # the border line's edges, fixed at both ends
     assert out["whole"]["seam"]["edges"] == 0
     assert out["region"]["inner"]["edges"] == out["whole"]["inner"]["edges"] > 0  # one zone for both
+    # against a truth that is the mesh itself, every angle is the truth's own bend: no excess
+    truth = band_angles(v, f, w, 0.1, {"region": (v, f)}, box=box, gt=(v, f))["region"]
+    assert truth["inner"]["p95_deg"] > 10 and abs(truth["inner_excess"]["p95_deg"]) < 0.5
+    flat = band_angles(v, f, w, 0.1, {"region": (v, f)}, box=box, gt=(v * [1, 1, 0.05], f))["region"]
+    assert flat["inner_excess"]["mean_deg"] > 5  # against a flatter truth the same angles are creases
 
 
 def test_bench_seed_is_stage_3s_seed_and_robust_refuses_it(capsys):

@@ -236,6 +236,22 @@ def test_region_travels_in_the_job_and_changes_the_hashes(tmp_path, case):
 
 
 # -- stages 1-2: the composited targets ---------------------------------------------------------
+def test_the_blend_fades_over_its_width_from_the_border_not_over_the_coarse_faces():
+    coarse = trimesh.creation.icosphere(1)  # 80 faces: edges of 0.2 at this radius, against a 0.02 band
+    v, f = np.asarray(coarse.vertices) * 0.33, np.asarray(coarse.faces)
+    rig = CameraRig.fit(v)
+    w = box_weights(v, (-1, -1, 0.05, 1, 1, 1))
+    narrow, wide = (region_images(v, f, w, rig, RES, width) for width in (0.02, 0.2))
+    n, seen = render_targets(v, f, rig, RES)
+    n_fixed, fixed_seen = render_targets(v, f[(w[f] == 0).all(1)], rig, RES)
+    region_seen = (seen > 0.99) & (fixed_seen < 0.01)  # pixels of faces with a region corner
+    fixed_front = (seen > 0.99) & (fixed_seen > 0.99) & ((n - n_fixed).norm(dim=-1) < 1e-4)  # a fixed face in front
+    assert (narrow[region_seen] > 0.99).float().mean() > 0.75  # all but a 0.02 strip at the border line
+    assert (wide[region_seen] > 0.99).float().mean() < 0.5
+    assert bool((narrow >= wide - 1e-6).all())  # a narrower band is the region sooner, nowhere later
+    assert fixed_front.sum() > 100 and float(narrow[fixed_front].max()) == 0.0  # the fixed faces are not the region
+
+
 def test_composite_takes_generated_inside_and_coarse_outside():
     gen_n = torch.tensor([0.0, 0.0, 1.0]).expand(6, 4, 4, 3)
     coarse_n = torch.tensor([1.0, 0.0, 0.0]).expand(6, 4, 4, 3)
@@ -282,6 +298,17 @@ def test_masks_stage_writes_the_region_targets(tmp_path, case):
     assert top.any() and bottom.any()
     assert np.allclose(tn[top], [1, 0, 0], atol=0.02)  # generated where the region is seen
     assert np.allclose(tn[bottom], n[0].numpy()[bottom], atol=0.02)  # the coarse render elsewhere
+    # the benchmark's region runs fit the same targets (cli/bench/refine.py composited_targets)
+    from meshrefine_core.cli.bench.refine import composited_targets
+
+    generated = torch.as_tensor(np.broadcast_to([1.0, 0, 0], (6, RES, RES, 3)).copy(), dtype=torch.float32)
+    bench, width = composited_targets(RefineTargets(generated, m), coarse.vertices, coarse.faces, w, rig)
+    assert width == MaskParams().region_falloff
+    for i in range(6):
+        tn, _ = read_normal_png(job.path(f"multiview/target_normal_{i:02d}.png"))
+        seen = (m[i] > 0.5).numpy()
+        diff = np.abs(tn[seen] - bench.normals[i].numpy()[seen])  # the stage blends 8-bit PNGs, the bench floats
+        assert diff.max() < 0.04 and diff.mean() < 0.005
     job.path(REGION_FILE).unlink()
     composite_region(ctx, MaskParams())
     assert not job.path("multiview/target_normal_00.png").exists()

@@ -316,6 +316,13 @@ def build_parser() -> argparse.ArgumentParser:
         "whole-mesh run inside the box (the row's 'region')",
     )
     br.add_argument(
+        "--region-targets",
+        default="composited",
+        choices=["composited", "generated"],
+        help="what the region run fits: the targets composited with the coarse mesh's own renders outside the "
+        "region, as a job's masks stage writes them (default), or the generated targets as they are",
+    )
+    br.add_argument(
         "--competitors",
         type=int,
         default=0,

@@ -140,8 +140,9 @@ for _s in [
         param_keys=["models"],
         # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette;
         # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's);
-        # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core)
-        version="5",
+        # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core);
+        # 6: a region's targets blend over the band's width from the border, per pixel (refine/region.py)
+        version="6",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),

@@ -127,23 +127,35 @@ def check_region(weights, vertices: int) -> torch.Tensor:
     return torch.as_tensor(check_weights(w, vertices))
 
 
-def vertex_blend(vertices, faces, weights, width: float) -> torch.Tensor:
-    """(V,) the coarse mesh's blend weights for compositing: :func:`step_scale` at its own vertices."""
-    w = check_region(weights, len(vertices))
-    fixed = (w <= 0).numpy()
-    dist = BorderDistance(border_points(vertices, faces, fixed))
-    return step_scale(w, dist(torch.as_tensor(np.asarray(vertices), dtype=torch.float32)), width)
-
-
 @torch.no_grad()
 def region_images(vertices, faces, weights, rig, resolution: int, width: float, device="cpu") -> torch.Tensor:
-    """(6, R, R) how much of each pixel of the rig's views is the region: :func:`vertex_blend`
-    rendered on the coarse mesh (nearest visible face wins) and filled into the background
-    (:func:`fill_background`); the compositing weights of :func:`composite`."""
+    """(6, R, R) how much of each pixel of the rig's views is the region, the compositing weights of
+    :func:`composite`: on the coarse mesh's faces with a region corner, :func:`falloff` of the
+    distance from the pixel's surface point to the border (:func:`border_points`, the distance the
+    steps fade over in stage 3) times the region's weight there (the interpolated weight over the
+    interpolated share of region corners: the corners' own weight, however near a fixed corner); 0
+    on the fixed faces; filled into the background (:func:`fill_background`).
+
+    Per pixel, not per coarse vertex: interpolating the vertices' blend over the coarse faces
+    would spread the band over a whole ring of coarse faces (0.06-0.09 of the diagonal on the
+    benchmark's 500-face meshes) however narrow ``width`` is (docs/refine.md "Region runs measured
+    on what a job fits")."""
     from .views import ViewRenderer
 
+    w = check_region(weights, len(vertices))
+    border = BorderDistance(border_points(vertices, faces, (w <= 0).numpy()))
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32, device=device)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.int64, device=device)
     renderer = ViewRenderer(rig, device)
-    renderer.render(v, f, resolution, attribute=vertex_blend(vertices, faces, weights, width).to(device))
-    return fill_background(renderer.last_attribute, renderer.last_covered)
+
+    def rendered(values: torch.Tensor) -> torch.Tensor:  # (6, R, R): the values interpolated per pixel
+        renderer.render(v, f, resolution, attribute=values.to(device=device, dtype=torch.float32))
+        return renderer.last_attribute
+
+    share = rendered((w > 0).float())  # the region corners' share at each pixel: 0 on the fixed faces
+    weight = rendered(w) / share.clamp_min(1e-12)
+    points = torch.stack([rendered(v[:, k]) for k in range(3)], -1)
+    covered = renderer.last_covered
+    near = falloff(border(points.reshape(-1, 3)).reshape(share.shape), width)
+    blend = torch.where(covered & (share > 0), weight.clamp(0.0, 1.0) * near, torch.zeros_like(share))
+    return fill_background(blend, covered)

@@ -31,6 +31,7 @@ def cli_bench_refine(args: argparse.Namespace) -> int:
         params=RefineParams.from_params(refine_overrides(args.seed, parse_overrides(args.set))),
         region=parse_box(args.region) if args.region else None,
         competitors=args.competitors,
+        region_targets=args.region_targets,
     )
     failed = [r["mesh"] for r in rows if r.get("error")]
     if failed:

@@ -211,6 +211,7 @@ def bench_one(
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
     competitors: int = 0,
+    region_targets: str = "composited",
 ) -> dict:
     """Run the protocol on one mesh (``samples`` surface points per mesh for the metrics); returns the JSON row.
 
@@ -218,7 +219,7 @@ def bench_one(
     noise, as the old flag; False or None: clean targets), seeded by ``perturb_seed``.
     ``region``: a box (x0, y0, z0, x1, y1, z1) in the normalised frame: the row's run is the whole
     mesh's, and ``row["region"]`` adds a run of the coarse vertices inside the box alone
-    (:func:`region_record`). ``competitors``: also run it beside that many busy processes and
+    (:func:`region_record`, on ``region_targets``). ``competitors``: also run it beside that many busy processes and
     record the slowdown (``row["competitors"]``: :func:`competition_record`)."""
     from ...mesh.backend import use_policy_threads
     from ...refine import RefineParams, RefineTargets, refine_mesh, render_targets
@@ -280,24 +281,51 @@ def bench_one(
         row["competitors"]["threads_alone"] = alone_threads
     if region is not None:
         row["region"] = region_record(
-            (v_gt, f_gt), (v_c, f_c), (v_r, f_r), seconds, region, targets, rig, p, device, samples
+            (v_gt, f_gt), (v_c, f_c), (v_r, f_r), seconds, region, targets, rig, p, device, samples, region_targets
         )
     if log:
         log(format_row(row))
     return row
 
 
-def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device, samples) -> dict:
+REGION_TARGETS = ("composited", "generated")
+
+
+def composited_targets(targets, v_c, f_c, w, rig, device="cpu"):
+    """What a job's stage 3 fits with a region (stages/masks.py ``composite_region``): ``targets``
+    where the region is seen, the coarse mesh's own renders elsewhere, blended over the masks
+    stage's band (``MaskParams.region_falloff``). Returns (RefineTargets, the band's width)."""
+    from ...refine import RefineTargets, render_targets
+    from ...refine.region import composite, region_images
+    from ...stages.masks import MaskParams
+
+    width = MaskParams().region_falloff
+    res = int(targets.masks.shape[-1])
+    coarse_n, coarse_m = render_targets(v_c, f_c, rig, res, device)
+    blend = region_images(v_c, f_c, w, rig, res, width, device)
+    return RefineTargets(*composite(targets.normals, targets.masks, coarse_n, coarse_m, blend)), width
+
+
+def region_record(
+    gt, coarse, whole, whole_seconds, box, targets, rig, p, device, samples, region_targets="composited"
+) -> dict:
     """``row["region"]``: the coarse vertices inside ``box`` refined alone; the metrics restricted to
     the box (:func:`surface_metrics` ``within``) of the coarse input, that run and the whole-mesh
     run; the largest distance from a fixed coarse vertex to the nearest result vertex (units of the
     diagonal, 1 here); the dihedral angles of the edges within ``region_falloff`` of the border
-    (mean and p95, degrees) of both runs; the runs' seconds."""
+    (mean and p95, degrees) of both runs; the runs' seconds. ``region_targets``: ``composited``
+    (what a job gives stage 3: :func:`composited_targets`) or ``generated`` (``targets`` as they
+    are, the whole run's; the rows before 2026-12-18's seventh session)."""
     from ...mesh.region import box_weights
     from ...refine import refine_mesh
 
     (v_gt, f_gt), (v_c, f_c), (v_w, f_w) = gt, coarse, whole
     w = box_weights(v_c, box)
+    blend_width = None
+    if region_targets == "composited":  # the targets outside the region are the coarse mesh's own, as in a job
+        targets, blend_width = composited_targets(targets, v_c, f_c, w, rig, device)
+    elif region_targets != "generated":
+        raise InputError(f"unknown region targets {region_targets!r}", f"use one of {', '.join(REGION_TARGETS)}")
     t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device, region=w)
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
@@ -308,6 +336,8 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
 
     out = {
         "box": [float(x) for x in box],
+        "targets": region_targets,
+        "blend_width": blend_width,
         "vertices_inside": int(w.sum()),
         "vertices_fixed": int((w == 0).sum()),
         "coarse": surface_metrics(v_gt, f_gt, v_c, f_c, samples, within=inside),
@@ -324,7 +354,7 @@ def region_record(gt, coarse, whole, whole_seconds, box, targets, rig, p, device
     c0, cr, cw = out["coarse"]["chamfer"], out["refined"]["chamfer"], out["whole"]["chamfer"]
     out["improvement_share"] = round((c0 - cr) / (c0 - cw), 3) if c0 > cw else None
     meshes = {"refined": (v_r, f_r), "whole": (v_w, f_w)}
-    out["band"] = band_angles(v_c, f_c, w, p.region_falloff, meshes, box=box)
+    out["band"] = band_angles(v_c, f_c, w, p.region_falloff, meshes, box=box, gt=(v_gt, f_gt))
     return out
 
 
@@ -415,7 +445,19 @@ def border_curve(v_c, f_c, w, per_edge: int = 8) -> np.ndarray:
     return np.concatenate([v[np.unique(mixed[fixed[mixed]])], along])
 
 
-def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
+def truth_bends(gt, mesh: trimesh.Trimesh, samples: int = 200_000) -> np.ndarray:
+    """(E,) per edge of ``mesh`` (``face_adjacency``), degrees: the angle between the ground truth's
+    normals nearest to its two faces' centres (``samples`` seeded surface points of ``gt`` =
+    (vertices, faces)): how much the true surface itself bends between the two faces, so a crease
+    the truth has (the fandisk's 90° edges) is not counted as a step."""
+    truth = trimesh.Trimesh(*gt, process=False)
+    points, face = trimesh.sample.sample_surface(truth, samples, seed=0)
+    _, nearest = cKDTree(points).query(mesh.triangles_center[mesh.face_adjacency].reshape(-1, 3), workers=1)
+    n = truth.face_normals[face[nearest]].reshape(-1, 2, 3)
+    return np.degrees(np.arccos(np.clip((n[:, 0] * n[:, 1]).sum(1), -1.0, 1.0)))
+
+
+def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None, gt=None) -> dict:
     """Per mesh, the mean and 95th percentile dihedral angle (degrees) of its edges whose midpoint
     lies within ``width`` of the fixed coarse surface (refine/region.py ``border_points``; both
     sides): ``all`` of them, and ``moved``, those with an end that is not one of the coarse input's
@@ -423,7 +465,9 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
     With ``box``, the same zone for every mesh: ``inner``, the edges whose midpoint is in the box
     and within ``width`` of the border line (:func:`border_curve`), and ``seam``, the edges between
     two fixed coarse vertices with a face that is not all fixed (the border line itself; none in a
-    whole-mesh run). A step or crease at the border shows as larger angles."""
+    whole-mesh run). A step or crease at the border shows as larger angles. With ``gt`` (vertices,
+    faces) too, ``inner_excess``: the inner zone's dihedral angles less the truth's own bend there
+    (:func:`truth_bends`)."""
     from ...refine.region import border_points
 
     border = border_points(v_c, f_c, w == 0)
@@ -444,7 +488,10 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None) -> dict:
         if curve is not None:
             lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
             in_box = ((mid >= lo) & (mid <= hi)).all(1)
-            rec["inner"] = _angle_stats(ang[in_box & (curve.query(mid, workers=1)[0] <= max(width, 1e-9))])
+            inner = in_box & (curve.query(mid, workers=1)[0] <= max(width, 1e-9))
+            rec["inner"] = _angle_stats(ang[inner])
+            if gt is not None:
+                rec["inner_excess"] = _angle_stats((ang - truth_bends(gt, m))[inner])
             all_fixed = kept[m.faces].all(1)[m.face_adjacency]  # (E, 2): each face of the edge
             rec["seam"] = _angle_stats(ang[~moved & ~all_fixed.all(1)])
         out[name] = rec
@@ -550,12 +597,16 @@ def format_row(r: dict) -> str:
         band = reg.get("band", {})
         lines.append(
             f"{'':<15} region: {reg['vertices_inside']} of {reg['vertices_inside'] + reg['vertices_fixed']} coarse "
-            f"vertices, improvement {reg['improvement_share']} of the whole run's, outside max displacement "
+            f"vertices ({reg.get('targets', 'generated')} targets), improvement {reg['improvement_share']} of the "
+            "whole run's, outside max displacement "
             f"{reg['outside_max_displacement']:.2e} ({reg['outside_removed_by_repair']} removed by the repair), "
             "band dihedral p95 (edges that moved) "
             + ", ".join(f"{k} {b['moved']['p95_deg']}" for k, b in band.items())
             + "; inner band p95 "
             + ", ".join(f"{k} {b['inner']['p95_deg']}" for k, b in band.items() if "inner" in b)
+            + " (less the truth's own bend: "
+            + ", ".join(f"{k} {b['inner_excess']['p95_deg']}" for k, b in band.items() if "inner_excess" in b)
+            + ")"
             + f"; seam mean {band.get('refined', {}).get('seam', {}).get('mean_deg')}"
         )
         x = reg.get("crossings")
@@ -586,6 +637,7 @@ def bench_refine(
     perturb_seed: int = 0,
     region: Sequence[float] | None = None,
     competitors: int = 0,
+    region_targets: str = "composited",
 ) -> list[dict]:
     """Benchmark refinement on ``meshes`` (default the shared meshes); prints a table, returns the rows.
 
@@ -598,13 +650,28 @@ def bench_refine(
     kinds = perturb_kinds(perturb)
     if kinds:
         kind_seed(perturb_seed, kinds[0])  # checks the seed
+    if region_targets not in REGION_TARGETS:
+        raise InputError(f"unknown region targets {region_targets!r}", f"use one of {', '.join(REGION_TARGETS)}")
     paths = [Path(m) for m in meshes] if meshes else default_meshes()
     log(HEADER)
     rows: list[dict] = []
     for pth in paths:
         try:
             rows.append(
-                bench_one(pth, iters, coarse, params, device, kinds, log, samples, perturb_seed, region, competitors)
+                bench_one(
+                    pth,
+                    iters,
+                    coarse,
+                    params,
+                    device,
+                    kinds,
+                    log,
+                    samples,
+                    perturb_seed,
+                    region,
+                    competitors,
+                    region_targets,
+                )
             )
         except Exception as e:  # noqa: BLE001 - one bad mesh is a failed row, not the end of the benchmark
             rows.append(failed_row(pth, e, iters, coarse, kinds, device, perturb_seed))
