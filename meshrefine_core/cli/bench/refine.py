@@ -291,6 +291,12 @@ def bench_one(
 REGION_TARGETS = ("composited", "generated")
 
 
+def check_region_targets(region_targets: str) -> None:
+    """An InputError unless ``region_targets`` is one of :data:`REGION_TARGETS`."""
+    if region_targets not in REGION_TARGETS:
+        raise InputError(f"unknown region targets {region_targets!r}", f"use one of {', '.join(REGION_TARGETS)}")
+
+
 def composited_targets(targets, v_c, f_c, w, rig, device="cpu"):
     """What a job's stage 3 fits with a region (stages/masks.py ``composite_region``): ``targets``
     where the region is seen, the coarse mesh's own renders elsewhere, blended over the masks
@@ -321,11 +327,10 @@ def region_record(
 
     (v_gt, f_gt), (v_c, f_c), (v_w, f_w) = gt, coarse, whole
     w = box_weights(v_c, box)
+    check_region_targets(region_targets)
     blend_width = None
     if region_targets == "composited":  # the targets outside the region are the coarse mesh's own, as in a job
         targets, blend_width = composited_targets(targets, v_c, f_c, w, rig, device)
-    elif region_targets != "generated":
-        raise InputError(f"unknown region targets {region_targets!r}", f"use one of {', '.join(REGION_TARGETS)}")
     t, c = time.perf_counter(), time.process_time()
     v_r, f_r, rows = refine_mesh(v_c, f_c, targets, rig, p, device=device, region=w)
     seconds, cpu = time.perf_counter() - t, time.process_time() - c
@@ -650,8 +655,7 @@ def bench_refine(
     kinds = perturb_kinds(perturb)
     if kinds:
         kind_seed(perturb_seed, kinds[0])  # checks the seed
-    if region_targets not in REGION_TARGETS:
-        raise InputError(f"unknown region targets {region_targets!r}", f"use one of {', '.join(REGION_TARGETS)}")
+    check_region_targets(region_targets)
     paths = [Path(m) for m in meshes] if meshes else default_meshes()
     log(HEADER)
     rows: list[dict] = []
