@@ -147,14 +147,13 @@ def region_images(vertices, faces, weights, rig, resolution: int, width: float, 
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32, device=device)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.int64, device=device)
     renderer = ViewRenderer(rig, device)
-
-    def rendered(values: torch.Tensor) -> torch.Tensor:  # (6, R, R): the values interpolated per pixel
-        renderer.render(v, f, resolution, attribute=values.to(device=device, dtype=torch.float32))
-        return renderer.last_attribute
-
-    share = rendered((w > 0).float())  # the region corners' share at each pixel: 0 on the fixed faces
-    weight = rendered(w) / share.clamp_min(1e-12)
-    points = torch.stack([rendered(v[:, k]) for k in range(3)], -1)
+    # one render interpolates, per pixel: the region corners' share (0 on the fixed faces), the weight, the point
+    renderer.render(
+        v, f, resolution, attribute=torch.cat([(w > 0).float()[:, None], w[:, None], v.cpu()], 1).to(device)
+    )
+    px = renderer.last_attribute
+    share, points = px[..., 0], px[..., 2:]
+    weight = px[..., 1] / share.clamp_min(1e-12)
     covered = renderer.last_covered
     near = falloff(border(points.reshape(-1, 3)).reshape(share.shape), width)
     blend = torch.where(covered & (share > 0), weight.clamp(0.0, 1.0) * near, torch.zeros_like(share))

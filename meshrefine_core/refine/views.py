@@ -90,8 +90,9 @@ class ViewRenderer:
         window holding that box and the whole mesh (3 px margin) is rendered: outside it the
         image is background anyway, and every per-pixel pass, forward and backward, shrinks.
         ``last_box`` is the window rendered (the full image without ``crop_to``).
-        With ``attribute`` (V,) (e.g. a region weight, refine/region.py) its interpolation, without
-        gradients or antialiasing, is ``last_attribute`` (B, H, W) and the covered pixels ``last_covered``.
+        With ``attribute`` (V,) (e.g. a region weight, refine/region.py) or (V, C) its interpolation,
+        without gradients or antialiasing, is ``last_attribute`` (B, H, W) or (B, H, W, C) and the
+        covered pixels ``last_covered``.
         """
         mvp = self.mvp if views is None else self.mvp.index_select(0, views)
         h, w = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
@@ -120,8 +121,9 @@ class ViewRenderer:
         mask = (cache.ids > 0).to(normals.dtype).view(*cache.shape, 1)
         if attribute is not None:
             with torch.no_grad():
-                vals = interpolate_compact(attribute.detach().reshape(-1, 1).to(normals.dtype), cache)
-                self.last_attribute = to_image(vals, cache)[..., 0]
+                a = attribute.detach()
+                image = to_image(interpolate_compact(a.reshape(a.shape[0], -1).to(normals.dtype), cache), cache)
+                self.last_attribute = image[..., 0] if a.ndim == 1 else image
             self.last_covered = (cache.ids > 0).view(*cache.shape)
         if topology is None:
             topology = mesh_topology(faces, verts.shape[0])

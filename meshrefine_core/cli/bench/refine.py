@@ -450,15 +450,22 @@ def border_curve(v_c, f_c, w, per_edge: int = 8) -> np.ndarray:
     return np.concatenate([v[np.unique(mixed[fixed[mixed]])], along])
 
 
-def truth_bends(gt, mesh: trimesh.Trimesh, samples: int = 200_000) -> np.ndarray:
-    """(E,) per edge of ``mesh`` (``face_adjacency``), degrees: the angle between the ground truth's
-    normals nearest to its two faces' centres (``samples`` seeded surface points of ``gt`` =
-    (vertices, faces)): how much the true surface itself bends between the two faces, so a crease
-    the truth has (the fandisk's 90° edges) is not counted as a step."""
+def truth_normals(gt, samples: int = 200_000) -> tuple[cKDTree, np.ndarray]:
+    """``samples`` seeded surface points of the ground truth ``gt`` = (vertices, faces), as a KD-tree,
+    and the (N, 3) normals of their faces: what :func:`truth_bends` looks up."""
     truth = trimesh.Trimesh(*gt, process=False)
     points, face = trimesh.sample.sample_surface(truth, samples, seed=0)
-    _, nearest = cKDTree(points).query(mesh.triangles_center[mesh.face_adjacency].reshape(-1, 3), workers=1)
-    n = truth.face_normals[face[nearest]].reshape(-1, 2, 3)
+    return cKDTree(points), truth.face_normals[face]
+
+
+def truth_bends(truth: tuple[cKDTree, np.ndarray], mesh: trimesh.Trimesh) -> np.ndarray:
+    """(E,) per edge of ``mesh`` (``face_adjacency``), degrees: the angle between the ground truth's
+    normals nearest to its two faces' centres (``truth``: :func:`truth_normals`): how much the true
+    surface itself bends between the two faces, so a crease the truth has (the fandisk's 90° edges)
+    is not counted as a step."""
+    tree, normals = truth
+    _, nearest = tree.query(mesh.triangles_center[mesh.face_adjacency].reshape(-1, 3), workers=1)
+    n = normals[nearest].reshape(-1, 2, 3)
     return np.degrees(np.arccos(np.clip((n[:, 0] * n[:, 1]).sum(1), -1.0, 1.0)))
 
 
@@ -480,6 +487,7 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None, gt=None) -> d
         return {}
     tree = cKDTree(border)
     curve = cKDTree(border_curve(v_c, f_c, w)) if box is not None else None
+    truth = truth_normals(gt) if gt is not None and box is not None else None  # sampled once for every mesh
     out = {}
     for name, (v, f) in meshes.items():
         m = trimesh.Trimesh(v, f, process=False)
@@ -495,8 +503,8 @@ def band_angles(v_c, f_c, w, width: float, meshes: dict, box=None, gt=None) -> d
             in_box = ((mid >= lo) & (mid <= hi)).all(1)
             inner = in_box & (curve.query(mid, workers=1)[0] <= max(width, 1e-9))
             rec["inner"] = _angle_stats(ang[inner])
-            if gt is not None:
-                rec["inner_excess"] = _angle_stats((ang - truth_bends(gt, m))[inner])
+            if truth is not None:
+                rec["inner_excess"] = _angle_stats((ang - truth_bends(truth, m))[inner])
             all_fixed = kept[m.faces].all(1)[m.face_adjacency]  # (E, 2): each face of the edge
             rec["seam"] = _angle_stats(ang[~moved & ~all_fixed.all(1)])
         out[name] = rec
