@@ -117,6 +117,69 @@ def test_a_dropped_leg_is_found_whole_though_the_coarse_leg_is_too_thin_for_a_co
     assert not bool(clean.missing.any())  # nothing dropped: nothing missing
 
 
+def _legs(radius: float, ys=(0.0,)):
+    """A body and legs of ``radius`` at (0.15, y) for each y: (body, [legs])."""
+    v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
+    body = trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)
+    legs = []
+    for y in ys:
+        leg = trimesh.creation.cylinder(radius=radius, height=0.4, sections=24)
+        leg.apply_translation((0.15, y, -0.12))
+        legs.append(leg)
+    return body, legs
+
+
+def _silhouettes(rig, *meshes) -> torch.Tensor:
+    m = trimesh.util.concatenate(list(meshes))
+    return render_targets(m.vertices, m.faces, rig, RES)[1]
+
+
+def test_a_dropped_leg_tip_is_found_though_no_core_reaches_it():
+    """SAM cuts a leg across and drops its lower part: the part touches the view's own mask above the
+    cut and no background core in the body, and the coarse leg is too thin to hold a core inset from
+    its outline; a pixel one inside the coarse leg, far from the mask, holds one now (the old rule
+    found none of it)."""
+    body, legs = _legs(0.03)
+    rig = CameraRig.fit(trimesh.util.concatenate([body, *legs]).vertices)
+    masks = _silhouettes(rig, body, *legs)
+    coarse_body, coarse_legs = _legs(0.012)  # the coarse leg a third as thick
+    coarse = _silhouettes(rig, coarse_body, *coarse_legs)
+    view = 2
+    below = ~R.dilate(_silhouettes(rig, body)[view] > 0.5, 10)
+    tip = (masks[view] > 0.5) & (_silhouettes(rig, *legs)[view] > 0.5) & below
+    assert int(tip.sum()) > 40  # the case: the leg's lower part, well away from the body
+    out = masks.clone()
+    out[view][tip] = 0.0
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    c = R.mask_consistency(out, mvp, rig.ortho_scale, coarse, 0, 1, 2, grow_px=3)
+    assert float(c.missing[view][tip].float().mean()) > 0.85
+    assert int((c.missing[view] & ~tip).sum()) < 0.25 * int(tip.sum())  # no leak into the background
+    assert bool((c.missing[torch.arange(6) != view] == 0).all())
+    assert not bool(R.mask_consistency(masks, mvp, rig.ortho_scale, coarse, 0, 1, 2, grow_px=3).missing.any())
+
+
+def test_a_leg_hidden_by_another_views_fault_is_found_the_second_time():
+    """Two legs one behind the other in the front view (0). View 0 drops both (they are one patch
+    there) and view 2 drops the far one: the front view's fault carves the far leg out of the hull
+    view 2 is checked against, so the first pass finds only view 0's part; the check is run again with
+    that part filled in, and finds view 2's leg too (one pass found none of it)."""
+    body, legs = _legs(0.03, (0.08, -0.08))
+    rig = CameraRig.fit(trimesh.util.concatenate([body, *legs]).vertices)
+    masks = _silhouettes(rig, body, *legs)
+    near, far = (_silhouettes(rig, leg) > 0.5 for leg in legs)
+    assert bool((near[0] == far[0]).all()) and not bool((near[2] & far[2]).any())  # the case
+    clear = ~R.dilate(_silhouettes(rig, body) > 0.5, 2)
+    dropped = torch.zeros_like(masks, dtype=torch.bool)
+    dropped[0], dropped[2] = near[0] & clear[0], far[2] & clear[2]
+    out = torch.where(dropped, torch.zeros_like(masks), masks)
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    c = R.mask_consistency(out, mvp, rig.ortho_scale, masks, 0, 1, 2, grow_px=3)
+    for view in (0, 2):
+        assert float(c.missing[view][dropped[view]].float().mean()) > 0.85, view
+    assert not bool((c.missing & ~R.dilate(dropped, 5)).any())  # a few pixels around what was dropped at most
+    assert float(c.weights[out > 0.5].mean()) > 0.99  # the other views' legs stay trusted
+
+
 def test_shares_name_the_faulty_view(case):
     out = P.perturb(case["normals"], case["masks"], "mask-blob", 0)
     (view,) = out.faults[0].views

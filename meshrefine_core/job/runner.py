@@ -141,8 +141,9 @@ for _s in [
         # 2: that record (refine/robust.py); 3: a missing part may reach past the coarse silhouette;
         # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's);
         # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core);
-        # 6: a region's targets blend over the band's width from the border, per pixel (refine/region.py)
-        version="6",
+        # 6: a region's targets blend over the band's width from the border, per pixel (refine/region.py);
+        # 7: missing parts found again against the hull with the others' filled in, and thin parts hold cores
+        version="7",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -161,8 +162,9 @@ for _s in [
         # 5: each view but the start view registered to the mesh by an affine map (refine.register_at);
         # 6: lone wrong normals of the targets filled in from their neighbours (refine.despeckle_deg),
         # and a missing mask part may reach 6 px past the coarse silhouette, not 3;
-        # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood)
-        version="7",
+        # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood);
+        # 8: missing parts found again against the hull with the others' filled in, thin parts hold cores
+        version="8",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

@@ -127,6 +127,30 @@ class Consistency:
 
 
 @torch.no_grad()
+def missing_parts(
+    fg: torch.Tensor, hull: torch.Tensor, coarse: torch.Tensor, inset_px: int, grow_px: int
+) -> torch.Tensor:
+    """(6, H, W) bool: background of the masks ``fg`` that the other views' ``hull`` and the coarse
+    silhouette ``coarse`` both call object (:func:`mask_consistency`'s *missing*). A core is such
+    background ``inset_px`` inside both outlines and ``inset_px`` from the mask, or, for a part too thin
+    for that (a coarse leg a few pixels wide), a pixel inside both by one pixel and ``2·inset_px`` from
+    the mask: either way a coarse outline lying a few pixels off the true one holds no core. The cores
+    are grown back to the coarse outline, flood the background the hull covers and the coarse
+    silhouette covers by more than a pixel, and (``grow_px``) reach that far past the coarse silhouette
+    through background the hull covers."""
+    core = (erode(coarse, inset_px) & erode(hull, inset_px) & ~dilate(fg, inset_px)) | (
+        erode(coarse, 1) & erode(hull, 1) & ~dilate(fg, 2 * inset_px)
+    )
+    missing = dilate(core, 2 * inset_px) & ~fg & coarse
+    if grow_px > 0:  # also past the coarse silhouette, through background the other views' hull covers
+        allowed = ~fg & hull & dilate(coarse, grow_px)
+        grown = flood(core & allowed, ~fg & hull & erode(coarse, 1))
+        for _ in range(2 * inset_px + grow_px):
+            grown = dilate(grown, 1) & allowed
+        missing |= grown
+    return missing
+
+
 def mask_consistency(
     masks: torch.Tensor,
     mvp: torch.Tensor,
@@ -140,35 +164,25 @@ def mask_consistency(
     """Cross-view consistency of the six ``masks`` (6, H, W) seen by the rig's views ``mvp`` (6, 4, 4).
 
     *Missing* (only with ``coarse_masks``, the coarse mesh's coverage in the same views): background
-    pixels whose neighbourhood (``inset_px`` inside the outlines, so that a coarse mesh a few pixels
-    off the truth flags nothing) is inside both the coarse silhouette and the other views' hull
-    (:func:`others_hull`), grown back to the outline. *Extra*: mask pixels of view i farther than
-    ``tolerance_px`` from the hull of the other views' masks with their missing parts filled in (else
-    a leg one view lacks would make the leg of the opposite view unexplained), and, with
-    ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part the
-    check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
-    With ``grow_px`` > 0 a missing part may also reach up to that many pixels beyond the coarse
-    silhouette, inside the other views' hull (grown from the core pixel by pixel through background
-    the hull covers): a limb the coarse mesh draws thinner than the truth is still found whole. Before
-    that, the core floods the background that the hull covers and the coarse silhouette covers by more
-    than a pixel, however far: a dropped leg whose coarse leg is too thin to hold a core of its own is
-    reached from the body (the pixel kept from the coarse outline stops the flood along the thin band
-    where a coarse outline lies just outside the true one).
+    that both the coarse silhouette and the other views' hull (:func:`others_hull`) call object,
+    found from cores far enough inside both that a coarse outline a few pixels off the truth holds
+    none (:func:`missing_parts`). It is found twice: the second time against the hull of the other
+    views with their own missing parts filled in, since a view that lacks a leg carves it out of the
+    others' hull too (two views dropping the cow's front legs hid each other's). *Extra*: mask pixels
+    of view i farther than ``tolerance_px`` from the hull of the other views' masks with their missing
+    parts filled in (else a leg one view lacks would make the leg of the opposite view unexplained),
+    and, with ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part
+    the check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
     """
     fg = masks > 0.5
     hull = others_hull(masks, mvp, ortho_scale, grid)
     missing = torch.zeros_like(fg)
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
-        core = erode(coarse, inset_px) & erode(hull, inset_px) & ~dilate(fg, inset_px)
-        missing = dilate(core, 2 * inset_px) & ~fg & coarse
-        if grow_px > 0:  # also past the coarse silhouette, through background the other views' hull covers
-            allowed = ~fg & hull & dilate(coarse, grow_px)
-            grown = flood(core & allowed, ~fg & hull & erode(coarse, 1))
-            for _ in range(2 * inset_px + grow_px):
-                grown = dilate(grown, 1) & allowed
-            missing |= grown
-        if missing.any():  # a part one view lacks must not make the others' pixels of it unexplained
+        missing = missing_parts(fg, hull, coarse, inset_px, grow_px)
+        if missing.any():  # again, against the hull of the other views with their missing parts filled in
+            hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
+            missing |= missing_parts(fg, hull, coarse, inset_px, grow_px)
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
     extra = fg & ~dilate(hull, tolerance_px)
     if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
