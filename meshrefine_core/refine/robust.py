@@ -182,8 +182,10 @@ def mask_consistency(
         missing = missing_parts(fg, hull, coarse, inset_px, grow_px)
         if missing.any():  # again, against the hull of the other views with their missing parts filled in
             hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
-            missing |= missing_parts(fg, hull, coarse, inset_px, grow_px)
-            hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
+            more = missing_parts(fg, hull, coarse, inset_px, grow_px) & ~missing
+            if more.any():
+                missing |= more
+                hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
     extra = fg & ~dilate(hull, tolerance_px)
     if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
         extra &= ~dilate(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
