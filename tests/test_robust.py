@@ -83,22 +83,27 @@ def test_grow_finds_a_dropped_part_beyond_a_thinner_coarse_silhouette(case, seed
     assert bool((clean.weights == 1).all())  # consistent masks: nothing is missing, grown or not
 
 
-def _body_and_leg(leg_radius: float):
+def _legs(radius: float, ys=(0.0,)):
+    """A body and legs of ``radius`` at (0.15, y) for each y: (body, [legs])."""
     v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
     body = trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)
-    leg = trimesh.creation.cylinder(radius=leg_radius, height=0.4, sections=24)
-    leg.apply_translation((0.15, 0.0, -0.12))
-    return body, leg
+    legs = []
+    for y in ys:
+        leg = trimesh.creation.cylinder(radius=radius, height=0.4, sections=24)
+        leg.apply_translation((0.15, y, -0.12))
+        legs.append(leg)
+    return body, legs
 
 
 def test_a_dropped_leg_is_found_whole_though_the_coarse_leg_is_too_thin_for_a_core():
     """The cow's decimated legs are too thin to hold a core inset from their outline, so only the top
     of a leg SAM dropped used to be found; the core now floods down the coarse leg."""
-    body, leg = _body_and_leg(0.03)
+    body, (leg,) = _legs(0.03)
     truth = trimesh.util.concatenate([body, leg])
     rig = CameraRig.fit(truth.vertices)
     normals, masks = render_targets(truth.vertices, truth.faces, rig, RES)
-    coarse_mesh = trimesh.util.concatenate(_body_and_leg(0.012))
+    coarse_body, coarse_legs = _legs(0.012)
+    coarse_mesh = trimesh.util.concatenate([coarse_body, *coarse_legs])
     coarse = render_targets(coarse_mesh.vertices, coarse_mesh.faces, rig, RES)[1]
     leg_only = render_targets(leg.vertices, leg.faces, rig, RES)[1] > 0.5
     view = 2
@@ -115,18 +120,6 @@ def test_a_dropped_leg_is_found_whole_though_the_coarse_leg_is_too_thin_for_a_co
     assert bool((c.missing[torch.arange(6) != view] == 0).all())
     clean = R.mask_consistency(masks, mvp, rig.ortho_scale, coarse, 0, 1, 2, grow_px=3)
     assert not bool(clean.missing.any())  # nothing dropped: nothing missing
-
-
-def _legs(radius: float, ys=(0.0,)):
-    """A body and legs of ``radius`` at (0.15, y) for each y: (body, [legs])."""
-    v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
-    body = trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)
-    legs = []
-    for y in ys:
-        leg = trimesh.creation.cylinder(radius=radius, height=0.4, sections=24)
-        leg.apply_translation((0.15, y, -0.12))
-        legs.append(leg)
-    return body, legs
 
 
 def _silhouettes(rig, *meshes) -> torch.Tensor:

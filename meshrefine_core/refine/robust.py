@@ -126,7 +126,6 @@ class Consistency:
         return extra, missing
 
 
-@torch.no_grad()
 def missing_parts(
     fg: torch.Tensor, hull: torch.Tensor, coarse: torch.Tensor, inset_px: int, grow_px: int
 ) -> torch.Tensor:
@@ -151,6 +150,7 @@ def missing_parts(
     return missing
 
 
+@torch.no_grad()
 def mask_consistency(
     masks: torch.Tensor,
     mvp: torch.Tensor,
