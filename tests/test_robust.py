@@ -3,6 +3,8 @@ weights, the warp-tolerant blur, and a short refinement under a background blob.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -276,11 +278,89 @@ def test_register_views_undoes_an_affine_warp_of_all_but_the_start_view(case):
     assert float((capped[:, :2].norm(dim=1) + capped[:, 2:].abs().sum(1)).max()) <= 0.5 + 1e-5
 
 
+def _four_legs():
+    """A body on four legs (slices through the legs are not convex, so silhouettes pin every view):
+    the mesh, its rig and its (normals, masks) at ``RES``²."""
+    v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
+    parts = [trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)]
+    for x in (-0.15, 0.15):
+        for y in (-0.1, 0.1):
+            leg = trimesh.creation.cylinder(radius=0.03, height=0.4, sections=24)
+            leg.apply_translation((x, y, -0.12))
+            parts.append(leg)
+    truth = trimesh.util.concatenate(parts)
+    rig = CameraRig.fit(truth.vertices)
+    return truth, rig, render_targets(truth.vertices, truth.faces, rig, RES)
+
+
+def test_silhouette_deficit_is_zero_for_one_objects_silhouettes_and_has_true_gradients():
+    _, rig, (_, masks) = _four_legs()
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float64)
+    pos = R.slice_positions(mvp, rig.ortho_scale, RES, RES)
+    rows = torch.arange(40, 90)
+    clean = R.silhouette_deficit(masks[:, rows].double(), pos)
+    assert float(clean.max()) < 3e-3, clean  # only the antialiased edges: measured 0.0012
+    theta = torch.zeros(6, 6, dtype=torch.float64)
+    theta[2, 0] = 1.7  # view 2 off to the side (not a whole pixel: bilinear sampling has kinks there)
+    moved = R._rows_moved(masks.double(), rows, R.affine_field(theta, RES, RES)[:, rows])
+    off = R.silhouette_deficit(moved, pos)
+    assert float(off[2]) > 5 * float(clean[2]) and float(off[4]) > 5 * float(clean[4]), (off, clean)
+
+    def total(t):
+        return R.silhouette_deficit(
+            R._rows_moved(masks.double(), rows, R.affine_field(t, RES, RES)[:, rows]), pos
+        ).sum()
+
+    theta[1, 1], theta[5, 2] = 0.3, 0.2  # off the kinks of every map checked
+    t = theta.clone().requires_grad_(True)
+    total(t).backward()
+    for view, k in ((2, 0), (1, 1), (5, 2)):
+        step = torch.zeros_like(theta)
+        step[view, k] = 1e-4
+        fd = (total(theta + step) - total(theta - step)) / 2e-4
+        assert float(t.grad[view, k]) == pytest.approx(float(fd), rel=0.02, abs=1e-5), (view, k)
+
+
+def test_register_silhouettes_undoes_a_shift_of_each_view_from_the_masks_alone():
+    _, rig, (_, masks) = _four_legs()
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    fg = masks > 0.5
+    still = R.register_silhouettes(masks, mvp, rig.ortho_scale)
+    assert float(R.affine_field(still, RES, RES).norm(dim=-1)[fg].mean()) < 0.05  # consistent views stay put
+    true = torch.zeros(6, 6)  # pixels at 128², within the 4 px (of 256²) the maps may reach
+    true[1:, :2] = torch.tensor([[1.0, -0.6], [-1.2, 0.4], [0.6, 0.8], [-0.8, -1.0], [1.2, 0.0]])
+    moved = P.warp_images(masks[..., None], R.affine_field(true, RES, RES), "zeros")[..., 0]
+    before = moved.clone()
+    got = R.register_silhouettes(moved, mvp, rig.ortho_scale)
+    assert torch.equal(moved, before) and float(got[0].abs().max()) == 0.0  # the start view is the reference
+    left = (R.affine_field(got, RES, RES) + R.affine_field(true, RES, RES)).norm(dim=-1)
+    was = R.affine_field(true, RES, RES).norm(dim=-1)
+    # measured: 1.17 / 1.27 / 1.00 / 1.28 / 1.20 px → 0.36 / 0.51 / 0.21 / 0.11 / 0.58
+    for i in range(1, 6):
+        assert left[i][fg[i]].mean() < 0.6 * was[i][fg[i]].mean(), (i, float(left[i][fg[i]].mean()))
+
+
+def test_refine_moves_a_view_by_its_silhouettes_before_the_first_step():
+    # the four-legged body seen as it is but for view 1, 1.5 px to the side: with register_silhouettes
+    # the targets are moved at the start, from the masks alone (the coarse mesh is the truth itself)
+    truth, rig, (n, m) = _four_legs()
+    theta = torch.zeros(6, 6)
+    theta[1, 0] = 1.5
+    img = P.warp_images(torch.cat([n * m[..., None], m[..., None]], -1), R.affine_field(theta, RES, RES), "zeros")
+    targets = RefineTargets(torch.nn.functional.normalize(img[..., :3], dim=-1, eps=1e-12), img[..., 3].clamp(0, 1))
+    params = _short(iters=10, register_at=[], register_silhouettes=True)
+    px = refine_mesh(truth.vertices, truth.faces, targets, rig, params)[2][-1]["silhouette_registration_px"]
+    # measured: 0.76 px for view 1 (the pull toward no move takes half), the others 0.27 or less
+    assert len(px) == 1 and px[0][0] == 0.0 and px[0][1] > 0.5 and px[0][1] > 2 * max(px[0][2:]), px
+    off = refine_mesh(truth.vertices, truth.faces, targets, rig, replace(params, iters=1, register_silhouettes=False))
+    assert "silhouette_registration_px" not in off[2][-1]
+
+
 def test_params_switch_the_options():
     p = RefineParams()  # the defaults docs/refine.md's measurements chose
     assert p.consistency and p.sil_band_px == 4 and p.align_normals
     assert p.irls_every == 0 and p.warp_blur_px == 0
-    assert p.register_at == (0.5, 0.625, 0.75, 0.875) and not p.register_normals
+    assert p.register_at == (0.5, 0.625, 0.75, 0.875) and not p.register_normals and not p.register_silhouettes
     assert p.despeckle_deg == 20 and RefineParams.from_params({"despeckle_deg": 0}).despeckle_deg == 0
     assert RefineParams.from_params({"register_at": []}).register_at == ()  # off
     with pytest.raises(InputError, match="refine.register_at"):

@@ -29,7 +29,11 @@ from ..remesh.repair import make_manifold, untangle
 from .bound import DistanceBand
 from .losses import foreground_box, refine_losses
 from .params import RefineParams
-from .perturb import REFERENCE_RESOLUTION, warp_images  # robustness lengths are in pixels of a view this size, scaled
+from .perturb import (  # robustness lengths are in pixels of a view this size, scaled
+    REFERENCE_RESOLUTION,
+    dilate,
+    warp_images,
+)
 from .region import (
     BorderDistance,
     border_points,
@@ -47,6 +51,7 @@ from .robust import (
     fill_speckles,
     mask_consistency,
     normal_rotations,
+    register_silhouettes,
     register_views,
     resample,
     residual_weights,
@@ -128,6 +133,26 @@ def static_weights(
     if p.sil_band_px > 0:
         weights = weights * band_weights(targets.masks, coarse, p.sil_band_px * px)
     return weights, record
+
+
+def silhouette_maps(
+    p: RefineParams, targets: RefineTargets, trust: torch.Tensor | None, renderer: ViewRenderer
+) -> torch.Tensor:
+    """(6, 6) affine maps (pixels of the targets) that make the targets' six silhouettes consistent
+    (``register_silhouettes``, refine/robust.py): the masks with the pixels ``consistency`` distrusts
+    mended (a dropped part filled in, a blob removed: as masks they would carve the hull of the others),
+    and their own deficits not counted within 3 pixels (of a 256² view) of them."""
+    fg = targets.masks > 0.5
+    flagged = torch.zeros_like(fg) if trust is None or not p.consistency else trust <= 0  # only consistency gives 0
+    near = max(1, round(3 * targets.resolution / REFERENCE_RESOLUTION))
+    return register_silhouettes(
+        (fg ^ flagged).to(targets.masks.dtype),
+        renderer.mvp,
+        renderer.pixel_size,
+        (~dilate(flagged, near)).to(targets.masks.dtype),
+        max_px=p.register_max_px,
+        seed=p.seed,
+    )
 
 
 @torch.no_grad()
@@ -259,29 +284,31 @@ def refine_mesh(
     reg_steps = set() if region is not None else {int(round(f * p.iters)) for f in p.register_at} - {0}
     base, base_trust, theta, irls_w = targets, trust, None, None
 
-    def registered() -> tuple[RefineTargets, torch.Tensor | None]:
+    def registered(fit: bool = True) -> tuple[RefineTargets, torch.Tensor | None]:
         """The start targets and their trust moved onto the current mesh's render (``register_at``),
-        at the targets' own resolution; the maps start from the last registration's."""
+        at the targets' own resolution; the maps start from the last registration's (``fit`` False:
+        moved by the last maps, ``theta``, as they are)."""
         nonlocal theta
         r = base.resolution
-        with torch.no_grad():
-            now = renderer.render(opt.vertices, opt.faces, r, None, topo, face_weight=p.face_normal_weight)
         img = base.image()
-        theta = register_views(
-            now,
-            img,
-            base_trust,
-            max_px=p.register_max_px * r / REFERENCE_RESOLUTION,
-            init=theta,
-            channels=(0, 1, 2, 3) if p.register_normals else (3,),
-        )
+        if fit:
+            with torch.no_grad():
+                now = renderer.render(opt.vertices, opt.faces, r, None, topo, face_weight=p.face_normal_weight)
+            theta = register_views(
+                now,
+                img,
+                base_trust,
+                max_px=p.register_max_px * r / REFERENCE_RESOLUTION,
+                init=theta,
+                channels=(0, 1, 2, 3) if p.register_normals else (3,),
+            )
         e = affine_field(theta, r, r)
         moved = warp_images(img, e, "zeros")
         m = moved[..., 3].clamp(0.0, 1.0)
         n = torch.nn.functional.normalize(moved[..., :3], dim=-1, eps=1e-12)
         tr = None if base_trust is None else warp_images(base_trust[..., None] - 1.0, e, "zeros")[..., 0] + 1.0
         fg = base.masks > 0.5
-        record.setdefault("registration_px", []).append(
+        record.setdefault("registration_px" if fit else "silhouette_registration_px", []).append(
             [round(float(e[i][fg[i]].norm(dim=-1).mean()) if fg[i].any() else 0.0, 3) for i in range(len(e))]
         )
         return RefineTargets(n, m), tr
@@ -323,6 +350,10 @@ def refine_mesh(
             targets, images, weighted = aligned(targets, it), {}, {}
             if it == 0:
                 base = targets
+        if it == 0 and p.register_silhouettes and region is None:
+            theta = silhouette_maps(p, base, base_trust, renderer)
+            targets, trust = registered(fit=False)
+            weights, images, weighted = _product(trust, irls_w), {}, {}
         if p.irls_every > 0 and it >= irls_from and (it - irls_from) % p.irls_every == 0:
             with torch.no_grad():  # the current residual, all six views at full resolution
                 now = renderer.render(opt.vertices, opt.faces, full_res, None, topo, face_weight=p.face_normal_weight)

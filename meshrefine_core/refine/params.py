@@ -91,6 +91,13 @@ class RefineParams(Params):
     #: warp-tolerant comparison: both images low-passed by a Gaussian of this many pixels (of a
     #: 256² view) during the full-resolution steps (0: off)
     warp_blur_px: float = bounded(0.0, 0, 16)
+    #: at the start, each view but the start view is moved by the affine map that makes the six
+    #: silhouettes most consistent with each other (refine/robust.py ``register_silhouettes``: from the
+    #: masks alone, before the mesh has bent to follow a view that disagrees; the masks' known faults,
+    #: ``consistency``, mended first); the registrations of ``register_at`` start from it. Off: better
+    #: on the cow's warp, worse under ``all`` on the fandisk and spot (docs/refine.md "Registering
+    #: the views from their silhouettes alone")
+    register_silhouettes: bool = False
     #: per-view registration: at these fractions of the steps each view but the start view is moved
     #: onto the current mesh's render by an affine map (refine/robust.py ``register_views``: a
     #: generator's views disagree by a few pixels), the targets and their weights resampled with

@@ -6,8 +6,8 @@ below turns the targets (and what else stage 3 knows: the rig, the coarse mesh's
 current renders) into per-view, per-pixel weights in [0, 1], ``(6, H, W)``; :func:`optimize.refine_mesh`
 multiplies both images of the loss by their product (a weighted L1: w·|p − t| = |w·p − w·t|),
 so the loss and its compiled kernel are unchanged. Which are on is :class:`RefineParams`'s
-``consistency``, ``sil_band_px``, ``irls_every``, ``warp_blur_px``, ``despeckle_deg`` and
-``register_at`` (docs/refine.md,
+``consistency``, ``sil_band_px``, ``irls_every``, ``warp_blur_px``, ``despeckle_deg``,
+``register_at`` and ``register_silhouettes`` (docs/refine.md,
 "Robustness to faulty views").
 
 - :func:`mask_consistency` — cross-view consistency of the masks: a mask pixel of view i is
@@ -20,7 +20,9 @@ so the loss and its compiled kernel are unchanged. Which are on is :class:`Refin
   from the current residual;
 - :func:`speckles`, :func:`fill_speckles` — isolated wrong normals found and filled in from their
   neighbours (the targets themselves, not a weight);
-- :func:`blur` — a Gaussian low-pass of both images (a warp of a few pixels costs less).
+- :func:`blur` — a Gaussian low-pass of both images (a warp of a few pixels costs less);
+- :func:`register_views` — each view moved by an affine map onto the current mesh's render;
+  :func:`register_silhouettes` — each view moved so that the six silhouettes agree, from the masks alone.
 
 All are pure: new tensors, inputs untouched, no gradients (the weights are constants of the loss).
 """
@@ -54,18 +56,24 @@ def flood(seed: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- visual hull
-def slice_columns(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
-    """(B, grid²) image column of each point of a ``grid``² lattice filling the frame's square in the
-    horizontal plane (side ``ortho_scale``, centred on the origin), in each view of ``mvp`` (B, 4, 4); −1 off
-    the frame. The rig's views are orthographic at elevation 0 (docs/conventions.md): a point's image row
-    depends on its height alone, the same in every view, and its column on its horizontal place alone,
-    so the visual hull can be carved one image row (one horizontal slice) at a time."""
+def slice_positions(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
+    """(B, grid²) float64 image column (pixel-centre coordinates: pixel c spans [c − ½, c + ½]) of each
+    point of a ``grid``² lattice filling the frame's square in the horizontal plane (side
+    ``ortho_scale``, centred on the origin), in each view of ``mvp`` (B, 4, 4). The rig's views are
+    orthographic at elevation 0 (docs/conventions.md): a point's image row depends on its height alone,
+    the same in every view, and its column on its horizontal place alone, so the visual hull can be
+    carved one image row (one horizontal slice) at a time."""
     lin = (torch.arange(grid, dtype=torch.float64) + 0.5) / grid * ortho_scale - ortho_scale / 2
     x, y = torch.meshgrid(lin, lin, indexing="ij")
     m = mvp.double().cpu()
     cx = m[:, 0, 0, None] * x.flatten() + m[:, 0, 1, None] * y.flatten() + m[:, 0, 3, None]
-    col = torch.floor((cx / m[:, 3, 3, None] + 1.0) * (0.5 * w)).long()
-    return torch.where((col >= 0) & (col < w), col, torch.full_like(col, -1)).to(mvp.device)
+    return ((cx / m[:, 3, 3, None] + 1.0) * (0.5 * w) - 0.5).to(mvp.device)  # float64: exact pixel borders
+
+
+def slice_columns(mvp: torch.Tensor, ortho_scale: float, grid: int, w: int) -> torch.Tensor:
+    """(B, grid²) the image column (int64) holding each lattice point of :func:`slice_positions`; −1 off the frame."""
+    col = torch.floor(slice_positions(mvp, ortho_scale, grid, w) + 0.5).long()
+    return torch.where((col >= 0) & (col < w), col, torch.full_like(col, -1))
 
 
 def check_rig(mvp: torch.Tensor) -> None:
@@ -430,3 +438,95 @@ def register_views(
                     reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
                     theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
     return (theta * free).detach()
+
+
+def silhouette_deficit(masks: torch.Tensor, positions: torch.Tensor, weights: torch.Tensor | None = None):
+    """(B,) per view, the share of its mask that the *other* views' silhouettes cannot explain: mask
+    pixels whose ray misses the visual hull of the others (``masks`` (B, H', W) soft, in [0, 1], the
+    same H' image rows of every view; ``positions`` (B, G²) the lattice's columns, :func:`slice_positions`).
+    Soft and differentiable: a lattice point lies inside view j as much as view j's mask, linearly
+    interpolated along the row, covers it; inside the others' hull as the product over them; and a pixel
+    is explained by 1 − Π(1 − inside) over the points it sees (each point counted in the pixel that holds
+    it). ``weights`` (B, H', W) weigh each view's unexplained pixels (its area stays the whole mask).
+    Consistent silhouettes of one object score 0, up to their antialiased edges."""
+    b, h, w = masks.shape
+    c0 = positions.floor()
+    a = (positions - c0).to(masks.dtype)[:, None]
+    on = ((c0 >= 0) & (c0 < w - 1)).to(masks.dtype)[:, None]
+    idx = c0.long().clamp(0, w - 2)[:, None].expand(b, h, -1)
+    inside = (torch.gather(masks, 2, idx) * (1 - a) + torch.gather(masks, 2, idx + 1) * a) * on
+    logs = torch.log(inside.clamp_min(1e-6))
+    others = torch.exp(logs.sum(0, keepdim=True) - logs)  # (B, H', G²): inside every other view
+    pixel = torch.floor(positions + 0.5).long().clamp(0, w - 1)[:, None].expand(b, h, -1)
+    missed = torch.zeros_like(masks).scatter_add_(2, pixel, torch.log1p(-others.clamp(max=1 - 1e-6)))
+    unexplained = masks * torch.exp(missed)  # exp(Σ log(1 − inside)): no point of the ray inside
+    if weights is not None:
+        unexplained = unexplained * weights
+    return unexplained.sum((1, 2)) / masks.sum((1, 2)).clamp_min(1.0)
+
+
+def register_silhouettes(
+    masks: torch.Tensor,
+    mvp: torch.Tensor,
+    ortho_scale: float,
+    weights: torch.Tensor | None = None,
+    fixed: Sequence[int] = (0,),
+    levels: Sequence[int] = (64, 128),
+    steps: int = 40,
+    rows: int = 32,
+    pull: float = 1e-3,
+    max_px: float = 4.0,
+    seed: int = 0,
+) -> torch.Tensor:
+    """(B, 6) per-view affine maps (:func:`affine_field`, pixels of the masks' resolution) that make the
+    ``masks`` (B, H, W) of the rig's views ``mvp`` consistent with each other, from the masks alone:
+    minimise the summed :func:`silhouette_deficit` of the moved masks, area-downsampled to each of
+    ``levels`` in turn, over ``rows`` random object rows a step (seeded by ``seed``), plus ``pull`` × the
+    squared maps in pixels of a 256² view. Silhouettes pin a view's map only where the slices they cut are
+    not convex (legs, gaps, concave sides), and views 1 and 5, which no other view mirrors, least; where
+    they cannot, the pull keeps the view where it is. The ``fixed`` views stay put, and every map is
+    clamped to ``max_px`` (of a 256² view) at the view's corners. Unlike :func:`register_views` no mesh is
+    needed, so it can run before the mesh has bent to follow a view that disagrees. ``weights`` (B, H, W):
+    how much each mask pixel's own deficit counts (0 on pixels known to be wrong); the masks carve the
+    hull as they are, so pass them with their known faults mended."""
+    check_rig(mvp)
+    b, h, w = masks.shape
+    ref = REFERENCE_RESOLUTION / h  # the maps are optimised in pixels of a 256² view
+    dev = masks.device
+    theta = torch.zeros(b, 6, dtype=torch.float32, device=dev, requires_grad=True)
+    free = torch.ones(b, 1, device=dev)
+    free[list(fixed)] = 0.0
+    gen = torch.Generator().manual_seed(int(seed))  # on the CPU: the same rows on every device
+    adam = torch.optim.Adam([theta], lr=0.05)
+    with torch.enable_grad():
+        for r in levels:
+            r = min(r, h)
+            down = (lambda x: x) if r == h else (lambda x: tf.interpolate(x[:, None], size=(r, r), mode="area")[:, 0])
+            m = down(masks.float())
+            wt = None if weights is None else down(weights.float())
+            pos = slice_positions(mvp, ortho_scale, r, r)
+            object_rows = (m > 0.5).any(2).any(0).nonzero().squeeze(1)
+            for _ in range(steps):
+                pick = object_rows[torch.randperm(len(object_rows), generator=gen)[:rows].to(dev)].sort().values
+                adam.zero_grad()
+                e = affine_field(theta * free * (r / REFERENCE_RESOLUTION), r, r)[:, pick]
+                moved = _rows_moved(m, pick, e)
+                deficit = silhouette_deficit(moved, pos, None if wt is None else _rows_moved(wt - 1.0, pick, e) + 1.0)
+                loss = deficit.sum() + pull * (theta * free).square().sum()
+                loss.backward()
+                adam.step()
+                with torch.no_grad():  # |t| + |M|·√2 bounds the corner displacement
+                    reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
+                    theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
+    return (theta * free / ref).detach().cpu()  # as register_views': the maps live on the CPU
+
+
+def _rows_moved(images: torch.Tensor, rows: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+    """(B, len(rows), W): ``images`` (B, H, W) resampled (bilinear, zeros outside) at the pixels of
+    ``rows`` moved by ``disp`` (B, len(rows), W, 2), as :func:`warp_images` does for whole images."""
+    b, h, w = images.shape
+    cols = torch.arange(w, dtype=disp.dtype, device=disp.device)
+    x = (2.0 * (cols + disp[..., 0]) + 1.0) / w - 1.0
+    y = (2.0 * (rows.to(disp)[:, None] + disp[..., 1]) + 1.0) / h - 1.0
+    grid = torch.stack([x, y], -1)
+    return tf.grid_sample(images[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0]
