@@ -302,13 +302,13 @@ def test_silhouette_deficit_is_zero_for_one_objects_silhouettes_and_has_true_gra
     assert float(clean.max()) < 3e-3, clean  # only the antialiased edges: measured 0.0012
     theta = torch.zeros(6, 6, dtype=torch.float64)
     theta[2, 0] = 1.7  # view 2 off to the side (not a whole pixel: bilinear sampling has kinks there)
-    moved = R._rows_moved(masks.double(), rows, R.affine_field(theta, RES, RES)[:, rows])
+    moved = P.warp_images(masks.double()[..., None], R.affine_field(theta, RES, RES)[:, rows], "zeros", rows)[..., 0]
     off = R.silhouette_deficit(moved, pos)
     assert float(off[2]) > 5 * float(clean[2]) and float(off[4]) > 5 * float(clean[4]), (off, clean)
 
     def total(t):
         return R.silhouette_deficit(
-            R._rows_moved(masks.double(), rows, R.affine_field(t, RES, RES)[:, rows]), pos
+            P.warp_images(masks.double()[..., None], R.affine_field(t, RES, RES)[:, rows], "zeros", rows)[..., 0], pos
         ).sum()
 
     theta[1, 1], theta[5, 2] = 0.3, 0.2  # off the kinks of every map checked

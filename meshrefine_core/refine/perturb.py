@@ -401,12 +401,15 @@ def displacement(
     return fine.permute(0, 2, 3, 1).contiguous(), amp
 
 
-def warp_images(images: torch.Tensor, disp: torch.Tensor, padding: str = "border") -> torch.Tensor:
+def warp_images(
+    images: torch.Tensor, disp: torch.Tensor, padding: str = "border", rows: torch.Tensor | None = None
+) -> torch.Tensor:
     """(N, H, W, C) images resampled bilinearly at pixel + ``disp`` ((N, H, W, 2) pixels, column and
     row): ``out[p] = images[p + disp[p]]``; outside, the border repeated (``padding`` "border") or
-    zeros ("zeros": a registered view must not repeat an edge pixel of its mask). Differentiable."""
+    zeros ("zeros": a registered view must not repeat an edge pixel of its mask). Differentiable.
+    With ``rows`` (R,) only those image rows' pixels are resampled: ``disp`` (N, R, W, 2), out (N, R, W, C)."""
     n, h, w, _ = images.shape
-    cols, rows = _pixel_grid(h, w, images.device)
+    cols, rows = (g if rows is None else g[rows] for g in _pixel_grid(h, w, images.device))
     x = (2.0 * (cols + disp[..., 0]) + 1.0) / w - 1.0
     y = (2.0 * (rows + disp[..., 1]) + 1.0) / h - 1.0
     grid = torch.stack([x, y], -1).to(images)

@@ -510,8 +510,10 @@ def register_silhouettes(
                 pick = object_rows[torch.randperm(len(object_rows), generator=gen)[:rows].to(dev)].sort().values
                 adam.zero_grad()
                 e = affine_field(theta * free * (r / REFERENCE_RESOLUTION), r, r)[:, pick]
-                moved = _rows_moved(m, pick, e)
-                deficit = silhouette_deficit(moved, pos, None if wt is None else _rows_moved(wt - 1.0, pick, e) + 1.0)
+                moved = warp_images(m[..., None], e, "zeros", pick)[..., 0]
+                deficit = silhouette_deficit(
+                    moved, pos, None if wt is None else warp_images(wt[..., None] - 1.0, e, "zeros", pick)[..., 0] + 1.0
+                )
                 loss = deficit.sum() + pull * (theta * free).square().sum()
                 loss.backward()
                 adam.step()
@@ -519,14 +521,3 @@ def register_silhouettes(
                     reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
                     theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
     return (theta * free / ref).detach().cpu()  # as register_views': the maps live on the CPU
-
-
-def _rows_moved(images: torch.Tensor, rows: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
-    """(B, len(rows), W): ``images`` (B, H, W) resampled (bilinear, zeros outside) at the pixels of
-    ``rows`` moved by ``disp`` (B, len(rows), W, 2), as :func:`warp_images` does for whole images."""
-    b, h, w = images.shape
-    cols = torch.arange(w, dtype=disp.dtype, device=disp.device)
-    x = (2.0 * (cols + disp[..., 0]) + 1.0) / w - 1.0
-    y = (2.0 * (rows.to(disp)[:, None] + disp[..., 1]) + 1.0) / h - 1.0
-    grid = torch.stack([x, y], -1)
-    return tf.grid_sample(images[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0]
