@@ -85,14 +85,14 @@ def test_grow_finds_a_dropped_part_beyond_a_thinner_coarse_silhouette(case, seed
     assert bool((clean.weights == 1).all())  # consistent masks: nothing is missing, grown or not
 
 
-def _legs(radius: float, ys=(0.0,)):
-    """A body and legs of ``radius`` at (0.15, y) for each y: (body, [legs])."""
+def _legs(radius: float, at=((0.15, 0.0),)):
+    """A body and legs of ``radius`` at each (x, y) of ``at``: (body, [legs])."""
     v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
     body = trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)
     legs = []
-    for y in ys:
+    for x, y in at:
         leg = trimesh.creation.cylinder(radius=radius, height=0.4, sections=24)
-        leg.apply_translation((0.15, y, -0.12))
+        leg.apply_translation((x, y, -0.12))
         legs.append(leg)
     return body, legs
 
@@ -158,7 +158,7 @@ def test_a_leg_hidden_by_another_views_fault_is_found_the_second_time():
     there) and view 2 drops the far one: the front view's fault carves the far leg out of the hull
     view 2 is checked against, so the first pass finds only view 0's part; the check is run again with
     that part filled in, and finds view 2's leg too (one pass found none of it)."""
-    body, legs = _legs(0.03, (0.08, -0.08))
+    body, legs = _legs(0.03, ((0.15, 0.08), (0.15, -0.08)))
     rig = CameraRig.fit(trimesh.util.concatenate([body, *legs]).vertices)
     masks = _silhouettes(rig, body, *legs)
     near, far = (_silhouettes(rig, leg) > 0.5 for leg in legs)
@@ -281,14 +281,8 @@ def test_register_views_undoes_an_affine_warp_of_all_but_the_start_view(case):
 def _four_legs():
     """A body on four legs (slices through the legs are not convex, so silhouettes pin every view):
     the mesh, its rig and its (normals, masks) at ``RES``²."""
-    v, f = _ellipsoid(3, (0.3, 0.2, 0.15))
-    parts = [trimesh.Trimesh(v + (0.0, 0.0, 0.1), f, process=False)]
-    for x in (-0.15, 0.15):
-        for y in (-0.1, 0.1):
-            leg = trimesh.creation.cylinder(radius=0.03, height=0.4, sections=24)
-            leg.apply_translation((x, y, -0.12))
-            parts.append(leg)
-    truth = trimesh.util.concatenate(parts)
+    body, legs = _legs(0.03, [(x, y) for x in (-0.15, 0.15) for y in (-0.1, 0.1)])
+    truth = trimesh.util.concatenate([body, *legs])
     rig = CameraRig.fit(truth.vertices)
     return truth, rig, render_targets(truth.vertices, truth.faces, rig, RES)
 

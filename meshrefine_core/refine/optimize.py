@@ -33,6 +33,7 @@ from .perturb import (  # robustness lengths are in pixels of a view this size, 
     REFERENCE_RESOLUTION,
     dilate,
     warp_images,
+    warp_weights,
 )
 from .region import (
     BorderDistance,
@@ -306,7 +307,7 @@ def refine_mesh(
         moved = warp_images(img, e, "zeros")
         m = moved[..., 3].clamp(0.0, 1.0)
         n = torch.nn.functional.normalize(moved[..., :3], dim=-1, eps=1e-12)
-        tr = None if base_trust is None else warp_images(base_trust[..., None] - 1.0, e, "zeros")[..., 0] + 1.0
+        tr = None if base_trust is None else warp_weights(base_trust, e)
         fg = base.masks > 0.5
         record.setdefault("registration_px" if fit else "silhouette_registration_px", []).append(
             [round(float(e[i][fg[i]].norm(dim=-1).mean()) if fg[i].any() else 0.0, 3) for i in range(len(e))]

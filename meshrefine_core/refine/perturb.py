@@ -417,6 +417,12 @@ def warp_images(
     return out.permute(0, 2, 3, 1)
 
 
+def warp_weights(weights: torch.Tensor, disp: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """(N, H, W) per-pixel weights moved as :func:`warp_images` moves their images (``rows`` likewise),
+    1 where they come from outside the frame: what lies beyond a view was never distrusted."""
+    return warp_images(weights[..., None] - 1.0, disp, "zeros", rows)[..., 0] + 1.0
+
+
 def warp(normals, masks, g: torch.Generator | int = 0, params: WarpParams | None = None) -> Perturbed:
     """Views 1–5 (the start view 0 is the reference the others disagree with) moved by smooth random
     displacement fields, normals and mask together: the premultiplied [normal·mask, mask] is

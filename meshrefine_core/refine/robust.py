@@ -37,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as tf
 
-from .perturb import REFERENCE_RESOLUTION, dilate, warp_images
+from .perturb import REFERENCE_RESOLUTION, dilate, warp_images, warp_weights
 
 
 def erode(region: torch.Tensor, radius: int = 1) -> torch.Tensor:
@@ -389,6 +389,14 @@ def affine_field(theta: torch.Tensor, h: int, w: int) -> torch.Tensor:
     return theta[:, None, None, :2] + torch.einsum("bij,hwj->bhwi", m, u)
 
 
+@torch.no_grad()
+def clamp_maps_(theta: torch.Tensor, max_px: float) -> None:
+    """Shrink each affine map of ``theta`` (B, 6, :func:`affine_field`) in place so that it moves no
+    corner of its view farther than ``max_px``: |t| + |M|·√2 bounds the corner displacement."""
+    reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
+    theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
+
+
 def register_views(
     pred: torch.Tensor,
     target: torch.Tensor,
@@ -434,9 +442,7 @@ def register_views(
                     loss = (moved - p).abs().mean()
                 loss.backward()
                 adam.step()
-                with torch.no_grad():  # |t| + |M|·√2 bounds the corner displacement
-                    reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
-                    theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
+                clamp_maps_(theta, max_px)
     return (theta * free).detach()
 
 
@@ -490,7 +496,7 @@ def register_silhouettes(
     how much each mask pixel's own deficit counts (0 on pixels known to be wrong); the masks carve the
     hull as they are, so pass them with their known faults mended."""
     check_rig(mvp)
-    b, h, w = masks.shape
+    b, h, _ = masks.shape
     ref = REFERENCE_RESOLUTION / h  # the maps are optimised in pixels of a 256² view
     dev = masks.device
     theta = torch.zeros(b, 6, dtype=torch.float32, device=dev, requires_grad=True)
@@ -511,13 +517,9 @@ def register_silhouettes(
                 adam.zero_grad()
                 e = affine_field(theta * free * (r / REFERENCE_RESOLUTION), r, r)[:, pick]
                 moved = warp_images(m[..., None], e, "zeros", pick)[..., 0]
-                deficit = silhouette_deficit(
-                    moved, pos, None if wt is None else warp_images(wt[..., None] - 1.0, e, "zeros", pick)[..., 0] + 1.0
-                )
+                deficit = silhouette_deficit(moved, pos, None if wt is None else warp_weights(wt, e, pick))
                 loss = deficit.sum() + pull * (theta * free).square().sum()
                 loss.backward()
                 adam.step()
-                with torch.no_grad():  # |t| + |M|·√2 bounds the corner displacement
-                    reach = theta[:, :2].norm(dim=1) + theta[:, 2:].abs().sum(1)
-                    theta.mul_((max_px / reach.clamp_min(max_px))[:, None])
+                clamp_maps_(theta, max_px)
     return (theta * free / ref).detach().cpu()  # as register_views': the maps live on the CPU
