@@ -390,8 +390,10 @@ def test_a_short_refine_under_a_blob_stays_closer_with_the_robust_options(case):
         pts = trimesh.sample.sample_surface(trimesh.Trimesh(vr, fr), 20000, seed=1)[0]
         return float(np.percentile(gt.query(pts)[0], 99)), log
 
-    plain, _ = worst(_short(consistency=False, sil_band_px=0, align_normals=False))
-    robust, log = worst(_short(consistency=True, sil_band_px=4.0, align_normals=False))
+    # at the silhouette weight of before the tenth session (2): at today's 1 the plain run grows no
+    # bump toward this blob (0.010 against 0.010), so the test would not see what the options do
+    plain, _ = worst(_short(w_sil=2.0, consistency=False, sil_band_px=0, align_normals=False))
+    robust, log = worst(_short(w_sil=2.0, consistency=True, sil_band_px=4.0, align_normals=False))
     assert robust < 0.5 * plain, (robust, plain)  # measured: 0.022 against 0.063
     record = next(r["consistency"] for r in log if "consistency" in r)
     assert record["extra"][5] > 0.05 and max(record["missing"]) < 0.01

@@ -163,8 +163,9 @@ for _s in [
         # 6: lone wrong normals of the targets filled in from their neighbours (refine.despeckle_deg),
         # and a missing mask part may reach 6 px past the coarse silhouette, not 3;
         # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood);
-        # 8: missing parts found again against the hull with the others' filled in, thin parts hold cores
-        version="8",
+        # 8: missing parts found again against the hull with the others' filled in, thin parts hold cores;
+        # 9: the silhouette weight w_sil 1, not 2
+        version="9",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

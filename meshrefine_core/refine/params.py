@@ -23,7 +23,9 @@ class RefineParams(Params):
     # loss L = w_normal·L_n + w_grad·L_∇n + w_sil·L_sil (L1 each), per-view weights
     w_normal: float = bounded(1.0, 0, 1000)
     w_grad: float = bounded(1.0, 0, 1000)
-    w_sil: float = bounded(2.0, 0, 1000)
+    #: 2 until the tenth session; 1 fits clean targets closer on all five benchmark meshes and lets a
+    #: view's warped outline bend the mesh less (docs/refine.md, "The silhouette weight halved")
+    w_sil: float = bounded(1.0, 0, 1000)
     view_weights: tuple[float, float, float, float, float, float] = bounded((1.0,) * 6, 0, 1000)
     #: loss multiplier: per-vertex gradients of a pixel-mean loss are tiny; this sets their
     #: scale against the optimizer's Laplacian term (Adam normalises everything else away).

@@ -6,7 +6,8 @@ perturbation kind of ``refine/perturb.py`` alone, ``all``) × seed × variant. S
 perturbation seed and the refinement's own (``RefineParams.seed``), so the clean runs of the seeds
 give the run-to-run spread and each faulty run compares with the clean run of its seed. Variants:
 ``before`` turns the robust options off (``consistency``, ``sil_band_px``, ``align_normals``,
-``register_at``: stage 3 as it was), ``after`` is the defaults. Cells run in ``jobs`` processes of one thread each; every
+``register_at``, ``despeckle_deg``) and sets the silhouette weight ``w_sil`` back to 2: stage 3 as it
+was; ``after`` is the defaults. Cells run in ``jobs`` processes of one thread each; every
 finished cell is appended to the JSON at once and a rerun with the same file skips the cells it
 holds, so an interrupted grid resumes. The summary table gives, per mesh, targets and variant, the
 mean Chamfer over the seeds, the largest ratio to that seed's clean run of the same variant, the
@@ -34,6 +35,7 @@ VARIANTS: dict[str, dict] = {
         "align_normals": False,
         "register_at": [],
         "despeckle_deg": 0.0,
+        "w_sil": 2.0,
     },
     "after": {},
 }
