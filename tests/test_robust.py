@@ -175,6 +175,34 @@ def test_a_leg_hidden_by_another_views_fault_is_found_the_second_time():
     assert float(c.weights[out > 0.5].mean()) > 0.99  # the other views' legs stay trusted
 
 
+def test_a_part_both_45_degree_views_drop_is_found_in_the_hull_of_all_but_one_other_view():
+    """The cow's head and front legs cut off in both 45° views (1 and 5): each view's fault carves the
+    part out of the hull the other is checked against, in both passes, so the strict hull finds none
+    of it; the hull of all but one of the other views (``spare`` 1) finds it in both."""
+    body, legs = _legs(0.03)
+    rig = CameraRig.fit(trimesh.util.concatenate([body, *legs]).vertices)
+    masks = _silhouettes(rig, body, *legs)
+    leg = _silhouettes(rig, *legs) > 0.5
+    clear = ~R.dilate(_silhouettes(rig, body) > 0.5, 2)
+    dropped = torch.zeros_like(masks, dtype=torch.bool)
+    for view in (1, 5):
+        dropped[view] = leg[view] & clear[view]
+    assert int(dropped[1].sum()) > 40 and int(dropped[5].sum()) > 40  # the case
+    out = torch.where(dropped, torch.zeros_like(masks), masks)
+    mvp = torch.as_tensor(rig.mvp(), dtype=torch.float32)
+    args = (out, mvp, rig.ortho_scale, masks, 0, 1, 2)
+    strict, spare = R.mask_consistency(*args, grow_px=3), R.mask_consistency(*args, grow_px=3, spare=1)
+    for view in (1, 5):
+        assert float(strict.missing[view][dropped[view]].float().mean()) < 0.2, view  # hidden from each other
+        assert float(spare.missing[view][dropped[view]].float().mean()) > 0.85, view
+    # no farther from what was dropped than a missing part may grow (2·inset + grow pixels), and not much of it
+    assert not bool((spare.missing & ~R.dilate(dropped, 2 * 2 + 3)).any())
+    assert int(spare.missing.sum()) < 2 * int(dropped.sum())
+    assert float(spare.weights[out > 0.5].mean()) > 0.99  # the other views' legs stay trusted
+    clean = R.mask_consistency(masks, mvp, rig.ortho_scale, masks, 0, 1, 2, grow_px=3, spare=1)
+    assert bool((clean.weights == 1).all())  # consistent masks: nothing missing or extra
+
+
 def test_shares_name_the_faulty_view(case):
     out = P.perturb(case["normals"], case["masks"], "mask-blob", 0)
     (view,) = out.faults[0].views

@@ -142,8 +142,9 @@ for _s in [
         # 4: ... by 6 px of a 256² view, not 3 (masks.consistency_grow_px, as refine's);
         # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core);
         # 6: a region's targets blend over the band's width from the border, per pixel (refine/region.py);
-        # 7: missing parts found again against the hull with the others' filled in, and thin parts hold cores
-        version="7",
+        # 7: missing parts found again against the hull with the others' filled in, and thin parts hold cores;
+        # 8: ... looked for in the hull of all but one of the other views (masks.consistency_spare_views)
+        version="8",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",
     ),
@@ -164,8 +165,9 @@ for _s in [
         # and a missing mask part may reach 6 px past the coarse silhouette, not 3;
         # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood);
         # 8: missing parts found again against the hull with the others' filled in, thin parts hold cores;
-        # 9: the silhouette weight w_sil 1, not 2
-        version="9",
+        # 9: the silhouette weight w_sil 1, not 2;
+        # 10: missing parts looked for in the hull of all but one of the other views (refine.consistency_spare_views)
+        version="10",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

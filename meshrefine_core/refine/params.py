@@ -73,6 +73,9 @@ class RefineParams(Params):
     #: ... and a missing part may reach this many pixels (of a 256² view) beyond the coarse
     #: silhouette, inside the other views' hull (the coarse mesh draws limbs thinner than they are)
     consistency_grow_px: int = bounded(6, 0, 64)
+    #: ... a missing part is looked for in the hull of all but this many of the other views, so that
+    #: two views that drop the same part do not hide it from each other (0: all of them)
+    consistency_spare_views: int = bounded(1, 0, 2)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)
     sil_band_px: float = bounded(4.0, 0, 1000)

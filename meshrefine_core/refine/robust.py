@@ -90,23 +90,28 @@ def check_rig(mvp: torch.Tensor) -> None:
         raise ValueError("mask consistency needs the rig's views: orthographic, elevation 0, one ortho scale")
 
 
-def others_hull(masks: torch.Tensor, mvp: torch.Tensor, ortho_scale: float, grid: int = 0, carve_px: int = 1):
+def others_hull(
+    masks: torch.Tensor, mvp: torch.Tensor, ortho_scale: float, grid: int = 0, carve_px: int = 1, spare: int = 0
+):
     """(6, H, W) bool: pixel p of view i sees the visual hull of the *other* views' silhouettes
     (``masks`` > 0.5, each grown by ``carve_px`` along its rows so that the hull is conservative).
     Carved per horizontal slice (:func:`slice_columns`) on a ``grid``² lattice (0: half the image
-    width, cells 2 pixels wide); each cell is splatted into view i with its footprint."""
+    width, cells 2 pixels wide); each cell is splatted into view i with its footprint. ``spare``: a
+    cell is in the hull when at most that many of the other views leave it out (1: a hull that one
+    faulty view cannot carve)."""
     check_rig(mvp)
     b, h, w = masks.shape
     grid = grid or max(16, w // 2)
+    need = b - 1 - int(spare)
     fg = dilate(masks > 0.5, carve_px, rows_only=True)
-    rows = fg.any(2).sum(0) >= b - 1  # elsewhere no cell is inside b - 1 views
+    rows = fg.any(2).sum(0) >= need  # elsewhere no cell is inside that many views
     fg = fg[:, rows]
     cols = slice_columns(mvp, ortho_scale, grid, w)  # (B, G²)
     inside = torch.stack([(c >= 0) & fg[j][:, c.clamp_min(0)] for j, c in enumerate(cols)])  # (B, H', G²)
     count = inside.sum(0, dtype=torch.int8)
     out = torch.zeros(b, int(rows.sum()), w + 1, device=masks.device)
     for i in range(b):
-        occ = ((count - inside[i].to(torch.int8)) == b - 1).float()
+        occ = ((count - inside[i].to(torch.int8)) >= need).float()
         idx = torch.where(cols[i] >= 0, cols[i], torch.full_like(cols[i], w)).expand(len(occ), -1)
         out[i].scatter_reduce_(1, idx, occ, "amax")
     full = torch.zeros(b, h, w, dtype=torch.bool, device=masks.device)
@@ -168,6 +173,7 @@ def mask_consistency(
     tolerance_px: int = 1,
     inset_px: int = 3,
     grow_px: int = 0,
+    spare: int = 0,
 ) -> Consistency:
     """Cross-view consistency of the six ``masks`` (6, H, W) seen by the rig's views ``mvp`` (6, 4, 4).
 
@@ -181,19 +187,24 @@ def mask_consistency(
     parts filled in (else a leg one view lacks would make the leg of the opposite view unexplained),
     and, with ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part
     the check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
+    ``spare``: missing parts are looked for in the hull of all but that many of the other views
+    (:func:`others_hull`), so that two views dropping the same part (the cow's head and front legs in
+    both 45° views) do not hide it from each other; extra pixels are judged against the whole hull.
     """
     fg = masks > 0.5
-    hull = others_hull(masks, mvp, ortho_scale, grid)
+
+    def hull_of(m: torch.Tensor, spare_views: int = 0) -> torch.Tensor:
+        return others_hull(m.to(masks.dtype), mvp, ortho_scale, grid, spare=spare_views)
+
+    hull = hull_of(fg)
     missing = torch.zeros_like(fg)
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
-        missing = missing_parts(fg, hull, coarse, inset_px, grow_px)
+        missing = missing_parts(fg, hull_of(fg, spare) if spare else hull, coarse, inset_px, grow_px)
         if missing.any():  # again, against the hull of the other views with their missing parts filled in
-            hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
-            more = missing_parts(fg, hull, coarse, inset_px, grow_px) & ~missing
-            if more.any():
-                missing |= more
-                hull = others_hull((fg | missing).to(masks.dtype), mvp, ortho_scale, grid)
+            more = missing_parts(fg, hull_of(fg | missing, spare), coarse, inset_px, grow_px) & ~missing
+            missing |= more
+            hull = hull_of(fg | missing)
     extra = fg & ~dilate(hull, tolerance_px)
     if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
         extra &= ~dilate(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
@@ -210,6 +221,7 @@ def consistency_lengths(p, resolution: int) -> dict:
         "tolerance_px": round(p.consistency_tolerance_px * px),
         "inset_px": max(1, round(p.consistency_inset_px * px)),
         "grow_px": round(p.consistency_grow_px * px),
+        "spare": p.consistency_spare_views,
     }
 
 
