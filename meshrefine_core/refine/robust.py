@@ -187,9 +187,12 @@ def mask_consistency(
     parts filled in (else a leg one view lacks would make the leg of the opposite view unexplained),
     and, with ``coarse_masks``, farther than ``inset_px`` outside the coarse silhouette (a missing part
     the check did not find must not cost the other views theirs). Both get weight 0, every other pixel 1.
-    ``spare``: missing parts are looked for in the hull of all but that many of the other views
-    (:func:`others_hull`), so that two views dropping the same part (the cow's head and front legs in
-    both 45° views) do not hide it from each other; extra pixels are judged against the whole hull.
+    ``spare``: first, missing parts inside the coarse silhouette are looked for in the hull of all but
+    that many of the other views (:func:`others_hull`), so that two views dropping the same part (the
+    cow's head and front legs in both 45° views) do not hide it from each other; the passes above then
+    run against the whole hull of the masks with those parts filled in (growing past the coarse
+    silhouette through the spare hull flagged true background around a part one view dropped).
+    Extra pixels are judged against the whole hull.
     """
     fg = masks > 0.5
 
@@ -200,9 +203,11 @@ def mask_consistency(
     missing = torch.zeros_like(fg)
     if coarse_masks is not None:
         coarse = coarse_masks > 0.5
-        missing = missing_parts(fg, hull_of(fg, spare) if spare else hull, coarse, inset_px, grow_px)
+        if spare:  # inside the coarse silhouette only (no growing past it): the spare hull is wide
+            missing = missing_parts(fg, hull_of(fg, spare), coarse, inset_px, 0)
+        missing |= missing_parts(fg, hull_of(fg | missing) if missing.any() else hull, coarse, inset_px, grow_px)
         if missing.any():  # again, against the hull of the other views with their missing parts filled in
-            more = missing_parts(fg, hull_of(fg | missing, spare), coarse, inset_px, grow_px) & ~missing
+            more = missing_parts(fg, hull_of(fg | missing), coarse, inset_px, grow_px) & ~missing
             missing |= more
             hull = hull_of(fg | missing)
     extra = fg & ~dilate(hull, tolerance_px)
