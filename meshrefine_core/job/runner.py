@@ -143,7 +143,7 @@ for _s in [
         # 5: a missing part's core floods the coarse silhouette's inside (a thin coarse leg holds no core);
         # 6: a region's targets blend over the band's width from the border, per pixel (refine/region.py);
         # 7: missing parts found again against the hull with the others' filled in, and thin parts hold cores;
-        # 8: ... looked for in the hull of all but one of the other views (masks.consistency_spare_views)
+        # 8: ... first looked for in the hull of all but one of the other views (masks.consistency_spare_views)
         version="8",
         params="meshrefine_core.stages.masks:MaskParams",
         description="foreground masks of the six generated views (Segment Anything)",

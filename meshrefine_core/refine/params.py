@@ -73,8 +73,8 @@ class RefineParams(Params):
     #: ... and a missing part may reach this many pixels (of a 256² view) beyond the coarse
     #: silhouette, inside the other views' hull (the coarse mesh draws limbs thinner than they are)
     consistency_grow_px: int = bounded(6, 0, 64)
-    #: ... a missing part is looked for in the hull of all but this many of the other views, so that
-    #: two views that drop the same part do not hide it from each other (0: all of them)
+    #: ... missing parts inside the coarse silhouette are first looked for in the hull of all but this many
+    #: of the other views, so that two views that drop the same part do not hide it from each other (0: off)
     consistency_spare_views: int = bounded(1, 0, 2)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)

@@ -72,8 +72,8 @@ class MaskParams(Params):
     consistency_tolerance_px: int = bounded(1, 0, 64)
     consistency_inset_px: int = bounded(3, 0, 64)
     consistency_grow_px: int = bounded(6, 0, 64)
-    #: ... a missing part is looked for in the hull of all but this many of the other views, so that
-    #: two views that drop the same part do not hide it from each other (0: all of them)
+    #: ... missing parts inside the coarse silhouette are first looked for in the hull of all but this many
+    #: of the other views, so that two views that drop the same part do not hide it from each other (0: off)
     consistency_spare_views: int = bounded(1, 0, 2)
     #: with a region: the band (units of the bbox diagonal) over which the composited targets blend
     #: from the generated views to the coarse renders (as refine.region_falloff blends the steps)
