@@ -166,8 +166,9 @@ for _s in [
         # 7: a missing part's core floods the coarse silhouette's inside (refine/robust.py flood);
         # 8: missing parts found again against the hull with the others' filled in, thin parts hold cores;
         # 9: the silhouette weight w_sil 1, not 2;
-        # 10: missing parts looked for in the hull of all but one of the other views (refine.consistency_spare_views)
-        version="10",
+        # 10: missing parts looked for in the hull of all but one of the other views (refine.consistency_spare_views);
+        # 11: a missing part inside the coarse silhouette takes the coarse render as its target (refine.missing_fill)
+        version="11",
         params="meshrefine_core.stages.refine:RefineStageParams",
         description="optimise the mesh against the six normal images (continuous remeshing)",
     ),

@@ -110,15 +110,17 @@ def visibility_scale(normals: torch.Tensor, view_dirs: torch.Tensor, strength: f
 @torch.no_grad()
 def static_weights(
     p: RefineParams, targets: RefineTargets, renderer: ViewRenderer, v0: torch.Tensor, f0: torch.Tensor
-) -> tuple[torch.Tensor | None, dict]:
-    """(6, H, W) per-pixel trust in the targets at their resolution from the options that need only
-    the targets, the rig and the coarse mesh (``consistency``, ``sil_band_px``; refine/robust.py), or
-    None when both are off; and a log record (per view, the shares flagged extra and missing)."""
+) -> tuple[RefineTargets, torch.Tensor | None, dict]:
+    """The targets with the missing parts filled in from the coarse mesh (``missing_fill``), their
+    (6, H, W) per-pixel trust at their resolution from the options that need only the targets, the rig
+    and the coarse mesh (``consistency``, ``sil_band_px``; refine/robust.py), or None when both are off;
+    and a log record (per view, the shares flagged extra and missing, and the pixels filled in)."""
     if not p.consistency and p.sil_band_px <= 0:
-        return None, {}
+        return targets, None, {}
     res = targets.resolution
     px = res / REFERENCE_RESOLUTION
-    coarse = renderer.render(v0, f0, res)[..., 3]
+    coarse_img = renderer.render(v0, f0, res)
+    coarse = coarse_img[..., 3]
     weights, record = torch.ones_like(targets.masks), {}
     if p.consistency:
         c = mask_consistency(
@@ -131,9 +133,28 @@ def static_weights(
         weights = weights * c.weights
         extra, missing = c.shares(targets.masks)
         record = {"extra": [round(x, 4) for x in extra], "missing": [round(x, 4) for x in missing]}
+        if p.missing_fill > 0:
+            targets, weights, filled = fill_missing(targets, weights, c.missing, coarse_img, p.missing_fill)
+            record["filled"] = filled
     if p.sil_band_px > 0:
         weights = weights * band_weights(targets.masks, coarse, p.sil_band_px * px)
-    return weights, record
+    return targets, weights, record
+
+
+def fill_missing(
+    targets: RefineTargets, weights: torch.Tensor, missing: torch.Tensor, coarse_img: torch.Tensor, weight: float
+) -> tuple[RefineTargets, torch.Tensor, list[int]]:
+    """New targets and weights where a missing part lies inside the coarse silhouette: the coarse
+    mesh's render (``coarse_img`` (6, H, W, 4) [normal·mask, mask]) as the target, at ``weight``. A part
+    that every view able to see it lost (the cow's front legs in both 45° views) is then held where the
+    coarse mesh has it instead of left to the views that cannot place it; and per view, the pixels filled."""
+    where = missing & (coarse_img[..., 3] > 0.5)
+    normals = torch.where(
+        where[..., None], torch.nn.functional.normalize(coarse_img[..., :3], dim=-1, eps=1e-12), targets.normals
+    )
+    masks = torch.where(where, coarse_img[..., 3], targets.masks)
+    weights = torch.where(where, torch.full_like(weights, weight), weights)
+    return RefineTargets(normals, masks), weights, [int(x) for x in where.flatten(1).sum(1)]
 
 
 def silhouette_maps(
@@ -221,7 +242,7 @@ def refine_mesh(
     images: dict[int, torch.Tensor] = {}
     view_w = torch.tensor(p.view_weights, dtype=torch.float32, device=dev)
     band = DistanceBand(v0.cpu().numpy(), f0.cpu().numpy(), p.max_offset, seed=p.seed) if p.max_offset > 0 else None
-    trust, trust_log = static_weights(p, targets, renderer, v0, f0)  # (6, H, W) or None
+    targets, trust, trust_log = static_weights(p, targets, renderer, v0, f0)  # trust (6, H, W) or None
     weights = trust  # times the IRLS weights once they exist
     weighted: dict[int, tuple] = {}  # per resolution: (6, R, R) weights, the weighted targets
     irls_from = int(math.ceil(p.irls_start * p.iters))
