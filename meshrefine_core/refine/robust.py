@@ -205,11 +205,16 @@ def mask_consistency(
         coarse = coarse_masks > 0.5
         if spare:  # inside the coarse silhouette only (no growing past it): the spare hull is wide
             missing = missing_parts(fg, hull_of(fg, spare), coarse, inset_px, 0)
-        missing |= missing_parts(fg, hull_of(fg | missing) if missing.any() else hull, coarse, inset_px, grow_px)
-        if missing.any():  # again, against the hull of the other views with their missing parts filled in
-            more = missing_parts(fg, hull_of(fg | missing), coarse, inset_px, grow_px) & ~missing
-            missing |= more
+            if missing.any():
+                hull = hull_of(fg | missing)
+        found = missing_parts(fg, hull, coarse, inset_px, grow_px) & ~missing
+        if found.any():  # again, against the hull of the other views with their missing parts filled in
+            missing |= found
             hull = hull_of(fg | missing)
+            more = missing_parts(fg, hull, coarse, inset_px, grow_px) & ~missing
+            if more.any():
+                missing |= more
+                hull = hull_of(fg | missing)
     extra = fg & ~dilate(hull, tolerance_px)
     if coarse_masks is not None:  # what the coarse mesh covers too is never distrusted: a part one
         extra &= ~dilate(coarse, inset_px)  # view lacks and the check missed must not cost the others theirs
