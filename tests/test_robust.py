@@ -204,8 +204,6 @@ def test_a_part_both_45_degree_views_drop_is_found_in_the_hull_of_all_but_one_ot
 
 
 def test_fill_missing_takes_the_coarse_render_inside_the_coarse_silhouette_only():
-    from meshrefine_core.refine.optimize import fill_missing
-
     g = torch.Generator().manual_seed(0)
     normals = torch.nn.functional.normalize(torch.randn(6, 8, 8, 3, generator=g), dim=-1)
     masks = torch.zeros(6, 8, 8)
@@ -219,14 +217,14 @@ def test_fill_missing_takes_the_coarse_render_inside_the_coarse_silhouette_only(
     weights = torch.ones(6, 8, 8)
     weights[missing] = 0.0
     before = (normals.clone(), masks.clone(), weights.clone())
-    out, w, filled = fill_missing(RefineTargets(normals, masks), weights, missing, coarse, 0.3)
+    out_n, out_m, w, filled = R.fill_missing(normals, masks, weights, missing, coarse, 0.3)
     assert filled == [0, 4, 0, 0, 0, 0]  # inside the coarse silhouette only (coverage > 0.5)
     inside = torch.zeros_like(missing)
     inside[1, 0, :4] = True
-    assert torch.allclose(out.normals[inside], torch.tensor([0.0, 0.0, -1.0]).expand(4, 3))
-    assert bool((out.masks[inside] == 1.0).all()) and bool((w[inside] == 0.3).all())
-    assert bool((w[missing & ~inside] == 0.0).all()) and bool((out.masks[missing & ~inside] == 0.0).all())
-    assert torch.equal(out.normals[~inside], normals[~inside]) and torch.equal(w[~inside], weights[~inside])
+    assert torch.allclose(out_n[inside], torch.tensor([0.0, 0.0, -1.0]).expand(4, 3))
+    assert bool((out_m[inside] == 1.0).all()) and bool((w[inside] == 0.3).all())
+    assert bool((w[missing & ~inside] == 0.0).all()) and bool((out_m[missing & ~inside] == 0.0).all())
+    assert torch.equal(out_n[~inside], normals[~inside]) and torch.equal(w[~inside], weights[~inside])
     for a, b in zip(before, (normals, masks, weights)):
         assert torch.equal(a, b)  # inputs untouched
 

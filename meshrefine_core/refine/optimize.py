@@ -49,6 +49,7 @@ from .robust import (
     band_weights,
     blur,
     consistency_lengths,
+    fill_missing,
     fill_speckles,
     mask_consistency,
     normal_rotations,
@@ -134,27 +135,14 @@ def static_weights(
         extra, missing = c.shares(targets.masks)
         record = {"extra": [round(x, 4) for x in extra], "missing": [round(x, 4) for x in missing]}
         if p.missing_fill > 0:
-            targets, weights, filled = fill_missing(targets, weights, c.missing, coarse_img, p.missing_fill)
+            normals, masks, weights, filled = fill_missing(
+                targets.normals, targets.masks, weights, c.missing, coarse_img, p.missing_fill
+            )
+            targets = RefineTargets(normals, masks)
             record["filled"] = filled
     if p.sil_band_px > 0:
         weights = weights * band_weights(targets.masks, coarse, p.sil_band_px * px)
     return targets, weights, record
-
-
-def fill_missing(
-    targets: RefineTargets, weights: torch.Tensor, missing: torch.Tensor, coarse_img: torch.Tensor, weight: float
-) -> tuple[RefineTargets, torch.Tensor, list[int]]:
-    """New targets and weights where a missing part lies inside the coarse silhouette: the coarse
-    mesh's render (``coarse_img`` (6, H, W, 4) [normal·mask, mask]) as the target, at ``weight``. A part
-    that every view able to see it lost (the cow's front legs in both 45° views) is then held where the
-    coarse mesh has it instead of left to the views that cannot place it; and per view, the pixels filled."""
-    where = missing & (coarse_img[..., 3] > 0.5)
-    normals = torch.where(
-        where[..., None], torch.nn.functional.normalize(coarse_img[..., :3], dim=-1, eps=1e-12), targets.normals
-    )
-    masks = torch.where(where, coarse_img[..., 3], targets.masks)
-    weights = torch.where(where, torch.full_like(weights, weight), weights)
-    return RefineTargets(normals, masks), weights, [int(x) for x in where.flatten(1).sum(1)]
 
 
 def silhouette_maps(

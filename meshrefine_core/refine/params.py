@@ -77,7 +77,7 @@ class RefineParams(Params):
     #: of the other views, so that two views that drop the same part do not hide it from each other (0: off)
     consistency_spare_views: int = bounded(1, 0, 2)
     #: a missing part inside the coarse silhouette gets the coarse mesh's render as its target, at this
-    #: weight (0: weight 0, the part left to the other views; refine/optimize.py ``fill_missing``)
+    #: weight (0: weight 0, the part left to the other views; refine/robust.py ``fill_missing``)
     missing_fill: float = bounded(0.3, 0, 1)
     #: where a target mask disagrees with the coarse mesh's silhouette, full weight within this
     #: many pixels (of a 256² view) of the coarse outline, then exp(-(d - band)/band) (0: off)

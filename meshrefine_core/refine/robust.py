@@ -6,7 +6,7 @@ below turns the targets (and what else stage 3 knows: the rig, the coarse mesh's
 current renders) into per-view, per-pixel weights in [0, 1], ``(6, H, W)``; :func:`optimize.refine_mesh`
 multiplies both images of the loss by their product (a weighted L1: w·|p − t| = |w·p − w·t|),
 so the loss and its compiled kernel are unchanged. Which are on is :class:`RefineParams`'s
-``consistency``, ``sil_band_px``, ``irls_every``, ``warp_blur_px``, ``despeckle_deg``,
+``consistency``, ``missing_fill``, ``sil_band_px``, ``irls_every``, ``warp_blur_px``, ``despeckle_deg``,
 ``register_at`` and ``register_silhouettes`` (docs/refine.md,
 "Robustness to faulty views").
 
@@ -20,6 +20,8 @@ so the loss and its compiled kernel are unchanged. Which are on is :class:`Refin
   from the current residual;
 - :func:`speckles`, :func:`fill_speckles` — isolated wrong normals found and filled in from their
   neighbours (the targets themselves, not a weight);
+- :func:`fill_missing` — a missing part inside the coarse silhouette takes the coarse mesh's render
+  as its target, at a low weight;
 - :func:`blur` — a Gaussian low-pass of both images (a warp of a few pixels costs less);
 - :func:`register_views` — each view moved by an affine map onto the current mesh's render;
   :func:`register_silhouettes` — each view moved so that the six silhouettes agree, from the masks alone.
@@ -342,6 +344,29 @@ def fill_speckles(normals: torch.Tensor, masks: torch.Tensor, flagged: torch.Ten
 
 # --------------------------------------------------------------------------- per-view normal rotation
 @torch.no_grad()
+def fill_missing(
+    normals: torch.Tensor,
+    masks: torch.Tensor,
+    weights: torch.Tensor,
+    missing: torch.Tensor,
+    coarse_img: torch.Tensor,
+    weight: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
+    """New normals, masks and weights where a :func:`mask_consistency` missing part lies inside the
+    coarse silhouette: the coarse mesh's render (``coarse_img`` (6, H, W, 4) [normal·mask, mask]) as the
+    target, at ``weight``. A part that every view able to see it lost (the cow's front legs in both 45°
+    views) is then held where the coarse mesh has it instead of left to the views that cannot place it;
+    and per view, the pixels filled."""
+    where = missing & (coarse_img[..., 3] > 0.5)
+    unit = tf.normalize(coarse_img[..., :3], dim=-1, eps=1e-12)
+    return (
+        torch.where(where[..., None], unit, normals),
+        torch.where(where, coarse_img[..., 3], masks),
+        torch.where(where, torch.full_like(weights, weight), weights),
+        [int(x) for x in where.flatten(1).sum(1)],
+    )
+
+
 def normal_rotations(pred: torch.Tensor, target: torch.Tensor, inset_px: int = 2) -> torch.Tensor:
     """(6, 3, 3) per view, the rotation R that best maps the target's normals onto the render's,
     R·t ≈ p in least squares (Kabsch: the SVD of Σ p tᵀ, a proper rotation) over the pixels both
