@@ -227,7 +227,8 @@ def mask_consistency(
 def consistency_lengths(p, resolution: int) -> dict:
     """:func:`mask_consistency`'s pixel lengths for ``resolution``² views from ``p``'s
     ``consistency_tolerance_px``, ``consistency_inset_px`` and ``consistency_grow_px``, which are given
-    in pixels of a 256² view (stage 3's RefineParams and the masks stage's MaskParams both carry them)."""
+    in pixels of a 256² view, and ``consistency_spare_views`` as it is (stage 3's RefineParams and the masks
+    stage's MaskParams both carry them)."""
     px = resolution / REFERENCE_RESOLUTION
     return {
         "tolerance_px": round(p.consistency_tolerance_px * px),
